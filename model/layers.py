@@ -1,0 +1,178 @@
+"""Transformer building blocks: 2-D RoPE, attention, MLP, encoder and decoder blocks.
+
+Parameter names follow the CroCo v2 layout (`attn.qkv`, `cross_attn.projq`, `norm_y`, ...)
+so that released checkpoints load strictly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+LN_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class RotaryPositions:
+    """cos/sin factors of 2-D RoPE for one token sequence, shaped (B or 1, 1, N, head_dim)."""
+
+    cos: Tensor
+    sin: Tensor
+
+
+def rotate_half_2d(t: Tensor) -> Tensor:
+    """rotate_half applied to the y half and the x half of the last axis separately."""
+    t4 = t.unflatten(-1, (2, 2, t.shape[-1] // 4))  # (..., axis, half, D/2)
+    return torch.stack((-t4[..., 1, :], t4[..., 0, :]), dim=-2).flatten(-3)
+
+
+def apply_rope(t: Tensor, rp: RotaryPositions) -> Tensor:
+    """Rotate queries or keys t (B, heads, N, head_dim) by their token positions."""
+    return t * rp.cos + rotate_half_2d(t) * rp.sin
+
+
+class RoPE2D(nn.Module):
+    """2-D rotary position embedding with base frequency `base` ("RoPE100"). No parameters.
+
+    The first half of each head vector is rotated by the token's y, the second by its x;
+    within a half of size D there are D/2 frequencies 1 / base^(2i/D), duplicated to D
+    ("rotate-half" pairing: element j pairs with j + D/2). Tables are cached per size.
+    """
+
+    def __init__(self, base: float = 100.0) -> None:
+        super().__init__()
+        self.base = base
+        self._tables: dict[tuple, tuple[Tensor, Tensor]] = {}
+
+    def _table(self, dim: int, max_pos: int, device: torch.device) -> tuple[Tensor, Tensor]:
+        key = (dim, max_pos, device)
+        if key not in self._tables:
+            inv_freq = 1.0 / self.base ** (torch.arange(0, dim, 2, device=device).float() / dim)
+            angles = torch.arange(max_pos, device=device).float()[:, None] * inv_freq[None]
+            angles = torch.cat((angles, angles), dim=-1)  # (max_pos, dim)
+            self._tables[key] = (angles.cos(), angles.sin())
+        return self._tables[key]
+
+    def forward(self, positions: Tensor, head_dim: int, dtype: torch.dtype) -> RotaryPositions:
+        """positions: (N, 2) or (B, N, 2) integer (y, x) token coordinates."""
+        half = head_dim // 2
+        max_pos = max(int(positions.max()) + 1, 1)
+        # Round the table size up so that tiles of varying size share one cached table.
+        cos, sin = self._table(half, 64 * ((max_pos + 63) // 64), positions.device)
+        y, x = positions[..., 0], positions[..., 1]
+        cos = torch.cat((cos[y], cos[x]), dim=-1)  # (B?, N, head_dim)
+        sin = torch.cat((sin[y], sin[x]), dim=-1)
+        if cos.dim() == 2:
+            cos, sin = cos[None], sin[None]
+        return RotaryPositions(cos[:, None].to(dtype), sin[:, None].to(dtype))
+
+
+def _attend(q: Tensor, k: Tensor, v: Tensor, return_attn: bool) -> tuple[Tensor, Tensor | None]:
+    """Scaled dot-product attention on (B, heads, N, head_dim); optionally the weights."""
+    if not return_attn:
+        return F.scaled_dot_product_attention(q, k, v), None
+    attn = (q @ k.transpose(-2, -1) * q.shape[-1] ** -0.5).softmax(dim=-1)  # (B, h, Nq, Nk)
+    return attn @ v, attn
+
+
+class Attention(nn.Module):
+    """Multi-head self attention with one fused qkv projection and RoPE on q and k."""
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, rp: RotaryPositions,
+                return_attn: bool = False) -> tuple[Tensor, Tensor | None]:
+        B, N, C = x.shape
+        qkv = self.qkv(x).view(B, N, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)  # each (B, heads, N, head_dim)
+        out, attn = _attend(apply_rope(q, rp), apply_rope(k, rp), v, return_attn)
+        return self.proj(out.transpose(1, 2).reshape(B, N, C)), attn
+
+
+class CrossAttention(nn.Module):
+    """Queries from x, keys and values from the memory y; RoPE by each side's positions."""
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.projq = nn.Linear(dim, dim)
+        self.projk = nn.Linear(dim, dim)
+        self.projv = nn.Linear(dim, dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def _split(self, t: Tensor) -> Tensor:
+        B, N, C = t.shape
+        return t.view(B, N, self.heads, C // self.heads).transpose(1, 2)  # (B, heads, N, hd)
+
+    def forward(self, x: Tensor, y: Tensor, rp_x: RotaryPositions, rp_y: RotaryPositions,
+                return_attn: bool = False) -> tuple[Tensor, Tensor | None]:
+        B, N, C = x.shape
+        q = apply_rope(self._split(self.projq(x)), rp_x)
+        k = apply_rope(self._split(self.projk(y)), rp_y)
+        out, attn = _attend(q, k, self._split(self.projv(y)), return_attn)
+        return self.proj(out.transpose(1, 2).reshape(B, N, C)), attn
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class EncoderBlock(nn.Module):
+    """Pre-norm ViT block: x += attn(norm1(x)); x += mlp(norm2(x))."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=LN_EPS)
+        self.attn = Attention(dim, heads)
+        self.norm2 = nn.LayerNorm(dim, eps=LN_EPS)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+
+    def forward(self, x: Tensor, rp: RotaryPositions,
+                return_attn: bool = False) -> tuple[Tensor, Tensor | None]:
+        out, attn = self.attn(self.norm1(x), rp, return_attn)
+        x = x + out
+        return x + self.mlp(self.norm2(x)), attn
+
+
+@dataclass
+class DecoderAttention:
+    """Attention maps of one decoder block, (B, heads, N_query, N_key) each."""
+
+    self_attn: Tensor | None
+    cross_attn: Tensor | None
+
+
+class DecoderBlock(nn.Module):
+    """Self attention on x, then cross attention from x to the (unchanged) memory y, then MLP."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=LN_EPS)
+        self.attn = Attention(dim, heads)
+        self.norm2 = nn.LayerNorm(dim, eps=LN_EPS)
+        self.norm_y = nn.LayerNorm(dim, eps=LN_EPS)
+        self.cross_attn = CrossAttention(dim, heads)
+        self.norm3 = nn.LayerNorm(dim, eps=LN_EPS)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+
+    def forward(self, x: Tensor, y: Tensor, rp_x: RotaryPositions, rp_y: RotaryPositions,
+                return_attn: bool = False) -> tuple[Tensor, DecoderAttention]:
+        out, self_attn = self.attn(self.norm1(x), rp_x, return_attn)
+        x = x + out
+        out, cross_attn = self.cross_attn(self.norm2(x), self.norm_y(y), rp_x, rp_y, return_attn)
+        x = x + out
+        return x + self.mlp(self.norm3(x)), DecoderAttention(self_attn, cross_attn)
