@@ -117,16 +117,91 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=cmd_serve)
 
 
+def _load_config_file(path: str) -> dict:
+    import json
+    import tomllib
+
+    text = Path(path).read_text()
+    try:
+        return tomllib.loads(text) if path.endswith(".toml") else json.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"cannot parse training config {path}: {exc}") from exc
+
+
+_TRAIN_FLAGS = ("preset", "init", "dataset", "data_root", "texture_dir", "steps", "batch_size",
+                "grad_accum", "crop", "lr", "warmup_steps", "precision", "mask_mean",
+                "mask_std", "mask_min", "mask_max", "disparity", "reconstruction",
+                "consistency", "gate_threshold", "seed", "device", "val_every", "ckpt_every", "log_every",
+                "threads", "out")
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .train import TrainConfig, train
+
+    values = _load_config_file(args.config) if args.config else {}
+    values.update({k: getattr(args, k) for k in _TRAIN_FLAGS if getattr(args, k) is not None})
+    cfg = TrainConfig.from_dict(values)
+    bar = tqdm(total=cfg.steps, desc="train", unit="step", disable=None)
+
+    def on_progress(record: dict) -> None:
+        bar.n = record["step"]
+        bar.set_postfix(loss=f"{record['loss']:.3f}", epe=f"{record.get('epe', 0):.2f}",
+                        pairs_s=f"{record['pairs_per_s']:.1f}", refresh=False)
+        bar.refresh()
+
+    try:
+        final = train(cfg, on_progress, resume=args.resume)
+    finally:
+        bar.close()
+    print(f"done: {final} (load it with load_model or --checkpoint)")
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="UniTT training (masked reconstruction + disparity)")
+    p.add_argument("--config", help="JSON or TOML file of TrainConfig fields; flags override it")
+    p.add_argument("--out", help="run folder: log.jsonl, checkpoint.pt, model.safetensors")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--preset")
+    p.add_argument("--init", help="start from a CroCo v2 .pth or one of our checkpoints")
+    p.add_argument("--dataset", help="synthetic (default) or a layout: sceneflow, kitti2012, "
+                   "kitti2015, eth3d, middlebury, folder")
+    p.add_argument("--data-root", dest="data_root")
+    p.add_argument("--texture-dir", dest="texture_dir", help="images for synthetic textures")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--batch-size", dest="batch_size", type=int)
+    p.add_argument("--grad-accum", dest="grad_accum", type=int)
+    p.add_argument("--crop", type=_crop, help="HxW, multiples of 32 (default: the preset's)")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--warmup-steps", dest="warmup_steps", type=int)
+    p.add_argument("--precision", choices=["fp32", "bf16", "fp16"])
+    p.add_argument("--mask-mean", dest="mask_mean", type=float)
+    p.add_argument("--mask-std", dest="mask_std", type=float)
+    p.add_argument("--mask-min", dest="mask_min", type=float)
+    p.add_argument("--mask-max", dest="mask_max", type=float)
+    for term in ("disparity", "reconstruction", "consistency"):
+        p.add_argument(f"--{term}", dest=term, action=argparse.BooleanOptionalAction,
+                       default=None, help=f"switch the {term} loss on/off")
+    p.add_argument("--gate-threshold", dest="gate_threshold", type=float,
+                   help="drop the disparity loss while tanh(L_recon) > this (paper 0.4)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device")
+    p.add_argument("--val-every", dest="val_every", type=int)
+    p.add_argument("--ckpt-every", dest="ckpt_every", type=int)
+    p.add_argument("--log-every", dest="log_every", type=int)
+    p.add_argument("--threads", type=int)
+    p.set_defaults(handler=cmd_train)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="unitt", description="UniTT-Stereo: unified "
                                      "transformer stereo matching")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_predict, _add_import, _add_serve, *_EXTRA_PARSERS):
+    for add in (_add_predict, _add_import, _add_train, _add_serve):
         add(sub)
     return parser
-
-
-_EXTRA_PARSERS: list[Callable[[argparse._SubParsersAction], None]] = []
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -136,8 +211,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        print(f"interrupted{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
         return 130
 
 

@@ -1,0 +1,1 @@
+"""Stereo data: file readers and writers, dataset layouts, training augmentation."""
