@@ -195,11 +195,78 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=cmd_train)
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from . import Predictor, load_model
+    from .baselines import sgbm
+    from .data.datasets import open_dataset
+    from .evaluate import evaluate_method, markdown_table, write_reports
+
+    dataset = open_dataset(args.dataset, args.root)
+    model = load_model(args.checkpoint)
+    predictor = Predictor(model, device=args.device, precision=args.precision,
+                          tile_overlap=args.tile_overlap, max_side=args.max_side)
+    bar = lambda it: tqdm(it, total=len(dataset), desc=args.dataset, unit="pair", disable=None)
+    samples = lambda: (dataset[i] for i in range(len(dataset)))  # read lazily, per method
+    results = [evaluate_method(f"unitt ({model.config.name})",
+                               lambda l, r: predictor.predict(l, r).disparity, samples(), bar)]
+    if args.baseline == "sgbm":
+        results.append(evaluate_method("sgbm", lambda l, r: sgbm(l, r, args.sgbm_max_disparity),
+                                       samples(), bar))
+    header = (f"`unitt eval --dataset {args.dataset}` on {len(dataset)} pairs from {args.root}; "
+              f"checkpoint {model.metadata.get('path') or model.metadata['provenance']}")
+    print(markdown_table(results, "pixel"))
+    print()
+    print(markdown_table(results, "image"))
+    write_reports(results, args.json, args.markdown, header)
+    return 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from .analysis_report import run_analysis
+
+    run_analysis(args.kind, args.checkpoint or [None], args.output, left=args.left,
+                 right=args.right, dataset=args.dataset, root=args.root, limit=args.limit)
+    return 0
+
+
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="benchmark metrics over a dataset layout")
+    p.add_argument("--dataset", required=True,
+                   help="sceneflow, kitti2012, kitti2015, eth3d, middlebury, folder")
+    p.add_argument("--root", required=True)
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--json", help="write per-image rows and aggregates here")
+    p.add_argument("--markdown", help="write the tables here")
+    p.add_argument("--baseline", choices=["sgbm"], help="add OpenCV SGBM as a reference row")
+    p.add_argument("--sgbm-max-disparity", type=float, default=256.0)
+    p.add_argument("--max-side", type=int, default=None)
+    p.add_argument("--tile-overlap", type=float, default=0.7)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"])
+    p.set_defaults(handler=cmd_eval)
+
+
+def _add_analyze(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("analyze", help="attention distance / Fourier analyses (plots + JSON)")
+    p.add_argument("kind", choices=["attention-distance", "fourier"])
+    p.add_argument("--left")
+    p.add_argument("--right")
+    p.add_argument("--dataset")
+    p.add_argument("--root")
+    p.add_argument("--limit", type=int, default=8, help="pairs taken from --dataset")
+    p.add_argument("--checkpoint", action="append",
+                   help="repeat to compare models on one plot (default: the embedded model)")
+    p.add_argument("-o", "--output", required=True, help="folder for the PNG plot and JSON")
+    p.set_defaults(handler=cmd_analyze)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="unitt", description="UniTT-Stereo: unified "
                                      "transformer stereo matching")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_predict, _add_import, _add_train, _add_serve):
+    for add in (_add_predict, _add_import, _add_train, _add_eval, _add_analyze, _add_serve):
         add(sub)
     return parser
 

@@ -1,0 +1,111 @@
+"""The embedded default model against OpenCV SGBM, on data never used for training.
+
+Prints EPE and bad@1/2/3 for the default model (or --checkpoint) and for SGBM at its best
+settings (3-way, block 3, P1 = 8*3*9, P2 = 32*3*9, uniqueness 10, speckle window 100 /
+range 2, holes filled from the nearest valid neighbours on the row) on:
+  1. held-out synthetic scenes (seeds >= HELD_OUT_SEED, never used in training);
+  2. real photographs warped by a known smooth disparity field;
+  3. real stereo pairs with ground truth found offline (scikit-image's Middlebury
+     Motorcycle, evaluation only).
+Then the seconds per 741x500 pair on this CPU and the model's size on disk.
+
+    python bench/default_model.py [--checkpoint PATH] [--scenes 16] [--precision fp32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from model import Predictor, load_model
+from model.baselines import sgbm
+from model.data.batches import HELD_OUT_SEED
+from model.data.evalsets import EvalPair, real_pairs_with_gt, warped_photo_pairs
+from model.metrics import MetricAccumulator
+
+KEYS = ("epe", "bad1", "bad2", "bad3")
+
+
+def synthetic_pairs(count: int, height: int = 384, width: int = 768) -> list[EvalPair]:
+    from model.data.synthetic import SyntheticConfig, SyntheticStereo
+
+    gen = SyntheticStereo(SyntheticConfig(height=height, width=width))
+    pairs = []
+    for i in range(count):
+        b = gen.generate([HELD_OUT_SEED + 10_000 + i])
+        to_img = lambda t: (t[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        disp = b["disparity"][0].numpy().astype(np.float32)
+        pairs.append(EvalPair(f"synthetic:{i}", to_img(b["left"]), to_img(b["right"]),
+                              np.where(b["valid"][0].numpy(), disp, np.inf),
+                              b["noc"][0].numpy()))
+    return pairs
+
+
+def evaluate(pairs: list[EvalPair], predictor: Predictor) -> dict[str, dict[str, float]]:
+    acc = {"default": MetricAccumulator(), "sgbm": MetricAccumulator()}
+    for pair in pairs:
+        finite = pair.disparity[np.isfinite(pair.disparity)]
+        max_d = float(finite.max()) if finite.size else 64.0
+        pred = predictor.predict(pair.left, pair.right).disparity
+        acc["default"].add(pred, pair.disparity)
+        acc["sgbm"].add(sgbm(pair.left, pair.right, max_d), pair.disparity)
+    return {k: a.aggregate("pixel") for k, a in acc.items()}
+
+
+def print_table(title: str, results: dict[str, dict[str, float]], count: int) -> bool:
+    print(f"\n{title} ({count} pairs, pixel-weighted)")
+    print(f"  {'method':10}" + "".join(f"{k:>9}" for k in KEYS))
+    for method, m in results.items():
+        print(f"  {method:10}" + "".join(f"{m[k]:9.3f}" for k in KEYS))
+    wins = all(results["default"][k] < results["sgbm"][k] for k in ("epe", "bad2"))
+    print(f"  default beats SGBM on EPE and bad@2: {'yes' if wins else 'NO'}")
+    return wins
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", default=None, help="default: the embedded model")
+    parser.add_argument("--scenes", type=int, default=16)
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    parser.add_argument("--tile-overlap", type=float, default=0.7)
+    args = parser.parse_args()
+
+    model = load_model(args.checkpoint)
+    predictor = Predictor(model, device="cpu", precision=args.precision,
+                          tile_overlap=args.tile_overlap)
+    meta = model.metadata
+    print(f"model: preset {meta['preset']}, {meta['params'] / 1e6:.2f}M params, "
+          f"{meta.get('provenance', '')}")
+    verdicts = []
+    sets = [("held-out synthetic scenes", synthetic_pairs(args.scenes)),
+            ("real photographs, known smooth disparity", warped_photo_pairs()),
+            ("real stereo pairs with GT (evaluation only)", real_pairs_with_gt())]
+    for title, pairs in sets:
+        if not pairs:
+            print(f"\n{title}: none available offline (install scikit-image for Motorcycle)")
+            continue
+        verdicts.append(print_table(title, evaluate(pairs, predictor), len(pairs)))
+
+    pair = real_pairs_with_gt() or warped_photo_pairs()
+    left = cv2.resize(pair[0].left, (741, 500))
+    right = cv2.resize(pair[0].right, (741, 500))
+    predictor.predict(left, right)  # warm-up
+    times = []
+    for _ in range(3):
+        t = time.perf_counter()
+        predictor.predict(left, right)
+        times.append(time.perf_counter() - t)
+    path = meta.get("path")
+    size = Path(path).stat().st_size / 1e6 if path else float("nan")
+    print(f"\nseconds per 741x500 pair ({args.precision}, overlap {args.tile_overlap}): "
+          f"{min(times):.3f} (target < 1 s: {'met' if min(times) < 1 else 'NOT met'})")
+    print(f"size on disk: {size:.1f} MB ({path})")
+    print(f"beats SGBM on all evaluated sets: {'yes' if all(verdicts) else 'NO'}")
+
+
+if __name__ == "__main__":
+    main()
