@@ -144,9 +144,13 @@ def read_torch_file(path: str | Path, trust_pickle: bool = False) -> dict:
     """torch.load with weights_only=True unless the caller explicitly trusts the file."""
     try:
         return torch.load(path, map_location="cpu", weights_only=not trust_pickle)
-    except (pickle.UnpicklingError, RuntimeError, AttributeError) as exc:
-        if trust_pickle:
-            raise ValueError(f"cannot read {path}: {exc}") from exc
+    except (pickle.UnpicklingError, RuntimeError, AttributeError, EOFError) as exc:
+        # Only the weights-only unpickler refusing a class means "pickled objects"; anything
+        # else is a corrupt or foreign file, and --trust-pickle would not help.
+        text = str(exc).lower()
+        refused = "weights only load failed" in text and ("global" in text or "class" in text)
+        if trust_pickle or not refused:
+            raise ValueError(f"cannot read {path} as a PyTorch checkpoint: {exc}") from exc
         raise ValueError(
             f"{path} holds pickled Python objects (e.g. an upstream training `args` Namespace), "
             "which torch.load can only read with weights_only=False. That is UNSAFE: it can run "
@@ -157,6 +161,10 @@ def read_torch_file(path: str | Path, trust_pickle: bool = False) -> dict:
 
 def _infer_croco_config(state: dict[str, Tensor], kwargs: dict | None) -> ModelConfig:
     """Match a CroCo state dict (and its croco_kwargs, if any) to a preset row."""
+    needed = ("patch_embed.proj.weight", "decoder_embed.weight", "enc_blocks.0.", "dec_blocks.0.")
+    absent = [k for k in needed if not any(key.startswith(k) for key in state)]
+    if absent:
+        raise ValueError(f"not a CroCo state dict: no {', '.join(absent)} keys")
     enc_dim = state["patch_embed.proj.weight"].shape[0]
     dec_dim = state["decoder_embed.weight"].shape[0]
     enc_depth = 1 + max(int(k.split(".")[1]) for k in state if k.startswith("enc_blocks."))

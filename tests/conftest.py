@@ -17,6 +17,7 @@ def _seed() -> None:
 @pytest.fixture(scope="session")
 def tiny_model():
     """A randomly initialised `tiny` network in eval mode (shared: do not train it)."""
+    torch.manual_seed(1234)  # session-scoped: built before the per-test seed
     return build_model("tiny").eval()
 
 

@@ -1,0 +1,220 @@
+"""The Predictor: input checks, resizing, tiling, precision and the reconstruction view."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from torch import nn
+
+from model.config import get_preset
+from model.predictor import IMAGENET_MEAN, Predictor
+from model.tiling import tile_offsets
+
+TILE = (64, 128)
+
+
+class ConstantModel(nn.Module):
+    """Stands in for UniTT: disparity `value` px everywhere, confidence logit 0.
+
+    Records the shape of every batch of tiles it sees.
+    """
+
+    def __init__(self, value: float) -> None:
+        super().__init__()
+        self.config = get_preset("tiny").replace(crop=TILE)
+        self.value = value
+        self.seen: list[tuple[int, ...]] = []
+
+    def num_tokens(self, height: int, width: int) -> int:
+        return (height // 16) * (width // 16)
+
+    def forward(self, left, right, mask=None):
+        assert left.shape == right.shape
+        self.seen.append(tuple(left.shape))
+        B, _, H, W = left.shape
+        return SimpleNamespace(disparity=torch.full((B, H, W), self.value),
+                               confidence=torch.zeros(B, H, W))
+
+
+def _pair(h: int, w: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return (rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+            rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
+
+
+@pytest.fixture(scope="module")
+def predictor(tiny_model) -> Predictor:
+    return Predictor(tiny_model, device="cpu", tile_size=TILE)
+
+
+# ------------------------------------------------------------------ sizes and scaling
+@pytest.mark.parametrize("size", [(32, 64), (48, 64), (40, 80), (16, 48), (64, 64)])
+def test_small_images_are_upscaled_and_disparity_scaled_back(size: tuple[int, int]) -> None:
+    h, w = size
+    stub = ConstantModel(12.0)
+    pred = Predictor(stub, device="cpu").predict(*_pair(h, w))
+    upscale = max(TILE[0] / h, TILE[1] / w)  # aspect kept, at least one tile in both axes
+    assert pred.disparity.shape == pred.uncertainty.shape == size
+    assert pred.disparity.dtype == np.float32
+    assert all(s[2:] == TILE for s in stub.seen)
+    # px measured on the upscaled image shrink back by the x ratio
+    np.testing.assert_allclose(pred.disparity, 12.0 / upscale, rtol=1e-5)
+    np.testing.assert_allclose(pred.uncertainty, 1.0 / upscale, rtol=1e-5)  # exp(c'(0)) = 1 px
+
+
+def test_large_images_are_tiled_at_native_scale() -> None:
+    stub = ConstantModel(7.5)
+    pred = Predictor(stub, device="cpu", tile_overlap=0.7, batch_size=3).predict(*_pair(100, 300))
+    assert pred.disparity.shape == (100, 300)
+    np.testing.assert_allclose(pred.disparity, 7.5, rtol=1e-6)
+    n_tiles = len(tile_offsets(100, TILE[0], 0.7)) * len(tile_offsets(300, TILE[1], 0.7))
+    assert n_tiles == 3 * 6  # 1 + ceil(36 / 19.2), 1 + ceil(172 / 38.4)
+    assert sum(s[0] for s in stub.seen) == n_tiles and max(s[0] for s in stub.seen) <= 3
+
+
+@pytest.mark.parametrize("where", ["constructor", "call"])
+def test_max_side_downscales_and_scales_disparity_up(where: str) -> None:
+    stub = ConstantModel(5.0)
+    if where == "constructor":
+        pred = Predictor(stub, device="cpu", max_side=128).predict(*_pair(128, 256))
+    else:
+        pred = Predictor(stub, device="cpu").predict(*_pair(128, 256), max_side=128)
+    assert stub.seen == [(1, 3, *TILE)]  # 256 -> 128: exactly one tile
+    assert pred.disparity.shape == (128, 256)
+    np.testing.assert_allclose(pred.disparity, 10.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("size", [(65, 131), (37, 150), (90, 77), (64, 128)])
+def test_outputs_have_the_input_size(predictor: Predictor, size: tuple[int, int]) -> None:
+    pred = predictor.predict(*_pair(*size))
+    assert pred.disparity.shape == pred.uncertainty.shape == size
+    assert np.isfinite(pred.disparity).all() and (pred.uncertainty > 0).all()
+    assert pred.elapsed_s > 0
+
+
+# ------------------------------------------------------------------ input kinds
+def test_pil_and_grey_inputs(predictor: Predictor, stereo_pair) -> None:
+    left, right = stereo_pair
+    ref = predictor.predict(left, right).disparity
+    pil = predictor.predict(Image.fromarray(left), Image.fromarray(right)).disparity
+    np.testing.assert_array_equal(pil, ref)
+
+    grey_l, grey_r = left[..., 0], right[..., 0]
+    as_rgb = predictor.predict(np.repeat(grey_l[..., None], 3, 2),
+                               np.repeat(grey_r[..., None], 3, 2))
+    np.testing.assert_array_equal(predictor.predict(grey_l, grey_r).disparity, as_rgb.disparity)
+    np.testing.assert_array_equal(predictor.predict(grey_l[..., None], grey_r[..., None]).disparity,
+                                  as_rgb.disparity)
+    pil_grey = predictor.predict(Image.fromarray(grey_l), Image.fromarray(grey_r)).disparity
+    np.testing.assert_array_equal(pil_grey, as_rgb.disparity)
+
+
+def test_bf16_is_close_to_fp32(tiny_model, stereo_pair) -> None:
+    fp32 = Predictor(tiny_model, device="cpu", tile_size=TILE).predict(*stereo_pair)
+    bf16 = Predictor(tiny_model, device="cpu", tile_size=TILE,
+                     precision="bf16").predict(*stereo_pair)
+    assert bf16.disparity.dtype == np.float32
+    # A random-init network predicts an almost flat map, so compare with its spread.
+    spread = float(fp32.disparity.max() - fp32.disparity.min())
+    err = np.abs(bf16.disparity - fp32.disparity)
+    assert err.max() < 0.1 * spread and err.mean() < 0.03 * spread
+    assert np.corrcoef(bf16.disparity.ravel(), fp32.disparity.ravel())[0, 1] > 0.98
+    assert not np.array_equal(bf16.disparity, fp32.disparity)  # it did run in bf16
+    np.testing.assert_allclose(bf16.uncertainty, fp32.uncertainty, rtol=0.01)
+
+
+def test_mask_ratio_in_predict_is_seeded(predictor: Predictor, stereo_pair) -> None:
+    plain = predictor.predict(*stereo_pair).disparity
+    a = predictor.predict(*stereo_pair, mask_ratio=0.5, seed=3).disparity
+    b = predictor.predict(*stereo_pair, mask_ratio=0.5, seed=3).disparity
+    c = predictor.predict(*stereo_pair, mask_ratio=0.5, seed=4).disparity
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, plain) and not np.allclose(a, c)
+
+
+# ------------------------------------------------------------------ errors
+@pytest.mark.parametrize(
+    "left, right, message",
+    [
+        (np.zeros((64, 128, 3), np.uint8), np.zeros((64, 120, 3), np.uint8),
+         "differ in size: 128x64 vs 120x64"),
+        (np.zeros((64, 128, 4), np.uint8), np.zeros((64, 128, 4), np.uint8),
+         r"RGB \(H, W, 3\) or grey \(H, W\) array, got shape \(64, 128, 4\)"),
+        (np.zeros((64, 128, 3), np.float32), np.zeros((64, 128, 3), np.float32),
+         r"uint8 \(0-255\), got float32"),
+        (np.zeros((10, 128, 3), np.uint8), np.zeros((10, 128, 3), np.uint8),
+         "128x10 are smaller than one 16x16 patch"),
+    ],
+)
+def test_bad_inputs(predictor: Predictor, left, right, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        predictor.predict(left, right)
+
+
+def test_too_many_pixels(tiny_model) -> None:
+    small_limit = Predictor(tiny_model, device="cpu", tile_size=TILE, max_pixels=5000)
+    with pytest.raises(ValueError, match="8192 pixels exceed the limit of 5000"):
+        small_limit.predict(*_pair(64, 128))
+
+
+def test_bad_settings(tiny_model, predictor: Predictor, stereo_pair) -> None:
+    with pytest.raises(ValueError, match=r"\['fp32', 'bf16', 'fp16'\], got 'fp64'"):
+        Predictor(tiny_model, device="cpu", precision="fp64")
+    for overlap in (-0.1, 0.95, 1.0):
+        with pytest.raises(ValueError, match=f"between 0 and 0.9, got {overlap}"):
+            Predictor(tiny_model, device="cpu", tile_overlap=overlap)
+        with pytest.raises(ValueError, match="between 0 and 0.9"):
+            predictor.predict(*stereo_pair, tile_overlap=overlap)
+    with pytest.raises(ValueError, match="multiple of 32"):
+        Predictor(tiny_model, device="cpu", tile_size=(48, 128))
+
+
+# ------------------------------------------------------------------ reconstruction
+MEAN_COLOUR = np.round(np.array(IMAGENET_MEAN) * 255)
+
+
+def _patches(image: np.ndarray, p: int = 16) -> np.ndarray:
+    h, w = image.shape[0] // p, image.shape[1] // p
+    return image.reshape(h, p, w, p, 3).transpose(0, 2, 1, 3, 4).astype(int)  # (h, w, p, p, 3)
+
+
+@pytest.mark.parametrize("ratio", [0.5, 0.3])
+def test_reconstruct(predictor: Predictor, stereo_pair, ratio: float) -> None:
+    left, right = stereo_pair  # 64x128: processed at its own size, 4x8 tokens
+    rec = predictor.reconstruct(left, right, mask_ratio=ratio, seed=1)
+    assert rec.masked_left.shape == rec.reconstruction.shape == (64, 128, 3)
+    assert rec.masked_left.dtype == rec.reconstruction.dtype == np.uint8
+    assert rec.disparity.shape == rec.uncertainty.shape == (64, 128)
+    assert rec.token_mask.shape == (4, 8) and rec.token_mask.dtype == bool
+    assert rec.token_mask.sum() == math.floor(ratio * 32 + 1e-9)
+    assert math.isfinite(rec.mse) and rec.mse > 0
+
+    mask = rec.token_mask
+    grey, recon, src = _patches(rec.masked_left), _patches(rec.reconstruction), _patches(left)
+    assert np.abs(grey[mask] - MEAN_COLOUR).max() <= 1  # masked patches: the mean colour
+    assert np.abs(grey[~mask] - src[~mask]).max() <= 1  # visible patches: the input
+    assert np.abs(recon[~mask] - src[~mask]).max() <= 1
+    assert np.abs(recon[mask] - src[mask]).mean() > 1  # the network had to guess these
+
+    again = predictor.reconstruct(left, right, mask_ratio=ratio, seed=1)
+    np.testing.assert_array_equal(again.token_mask, rec.token_mask)
+
+
+def test_reconstruct_without_masking(predictor: Predictor, stereo_pair) -> None:
+    rec = predictor.reconstruct(*stereo_pair, mask_ratio=0.0)
+    assert not rec.token_mask.any() and rec.mse == 0.0
+    assert np.abs(rec.reconstruction.astype(int) - stereo_pair[0]).max() <= 1
+
+
+def test_reconstruct_resizes_large_inputs(predictor: Predictor) -> None:
+    rec = predictor.reconstruct(*_pair(100, 900), mask_ratio=0.5, max_side=256)
+    assert rec.masked_left.shape == rec.reconstruction.shape == (100, 900, 3)
+    assert rec.disparity.shape == (100, 900)
+    h, w = rec.token_mask.shape
+    assert h % 2 == 0 and w % 2 == 0 and 16 * max(h, w) <= 256 + 16
+    assert abs(w / h - 9) < 9 * 0.5  # the aspect ratio survives roughly
