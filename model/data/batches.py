@@ -8,6 +8,8 @@ left/right (B, 3, H, W) in [0, 1], disparity (B, H, W) px (+inf unknown), valid 
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +36,18 @@ class BatchPlan:
         return list(range(first, first + self.batch_size))
 
 
+@contextlib.contextmanager
+def single_thread() -> Iterator[None]:
+    """Render on one thread: the generator's many small ops lose more to thread
+    contention than they gain (measured: 3.6 vs ~55 scenes/s at 192x384 on 2 cores)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 class SyntheticBatches:
     """Procedural scenes from model.data.synthetic at the training crop."""
 
@@ -49,12 +63,18 @@ class SyntheticBatches:
     def _seed(self, sample_id: int) -> int:
         return (self.plan.seed * 7_919_993 + sample_id) % HELD_OUT_SEED
 
+    def _generate(self, seeds: list[int]) -> dict[str, Tensor]:
+        if self.generator.device.type != "cpu":
+            return self.generator.generate(seeds)
+        with single_thread():
+            return self.generator.generate(seeds)
+
     def __call__(self, step: int) -> dict[str, Tensor]:
-        return self.generator.generate([self._seed(i) for i in self.plan.sample_ids(step)])
+        return self._generate([self._seed(i) for i in self.plan.sample_ids(step)])
 
     def held_out(self, count: int, start: int = 0) -> dict[str, Tensor]:
         """Scenes never used for training (seeds >= HELD_OUT_SEED)."""
-        return self.generator.generate([HELD_OUT_SEED + start + i for i in range(count)])
+        return self._generate([HELD_OUT_SEED + start + i for i in range(count)])
 
 
 class DatasetBatches:

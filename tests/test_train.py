@@ -1,0 +1,172 @@
+"""The trainer: learning, exact resume, interruption safety, DDP, configs and the CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model import load_model
+from model.cli import main as cli_main
+from model.train import TrainConfig, get_lr, param_groups, train
+
+FAST = dict(preset="tiny", steps=6, batch_size=2, crop=(64, 128), warmup_steps=2,
+            ckpt_every=3, precision="fp32", val_scenes=2)
+
+
+def read_log(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+
+
+def test_forty_steps_of_tiny_lower_the_loss(tmp_path):
+    # Fixed ratio and no gate, so every step optimises the same objective.
+    cfg = TrainConfig(out=str(tmp_path), preset="tiny", steps=40, batch_size=4,
+                      crop=(64, 128), lr=1e-3, warmup_steps=5, precision="bf16",
+                      mask_mean=0.3, mask_std=0.0, mask_min=0.3, mask_max=0.3,
+                      gate_threshold=1.0, val_scenes=4)
+    train(cfg)
+    log = read_log(tmp_path)
+    assert [r["step"] for r in log] == list(range(1, 41))
+    first = np.mean([r["loss"] for r in log[:8]])
+    last = np.mean([r["loss"] for r in log[-8:]])
+    assert last < 0.85 * first, (first, last)
+    assert {"disparity", "reconstruction", "consistency", "lr", "pairs_per_s"} <= set(log[0])
+    assert "val" in log[-1] and math.isfinite(log[-1]["val"]["epe"])
+
+
+def test_resume_continues_with_the_same_next_loss(tmp_path):
+    train(TrainConfig(out=str(tmp_path / "a"), **FAST))
+    reference = read_log(tmp_path / "a")
+
+    class Crash(Exception):
+        pass
+
+    def crash_at_step_4(record):
+        if record["step"] == 4:
+            raise Crash
+
+    with pytest.raises(Crash):
+        train(TrainConfig(out=str(tmp_path / "b"), **FAST), crash_at_step_4)
+    state = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 3  # the last checkpoint survived the crash intact
+    train(TrainConfig(out=str(tmp_path / "b"), **FAST), resume=True)
+    resumed = read_log(tmp_path / "b")
+    assert [r["step"] for r in resumed] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(reference, resumed):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-5, abs=1e-6)
+
+
+def test_written_checkpoint_loads_and_predicts(tmp_path):
+    final = train(TrainConfig(out=str(tmp_path), **FAST))
+    model = load_model(final)
+    assert model.config.name == "tiny"
+    assert "unitt train" in model.metadata["provenance"]
+    state = load_model(tmp_path / "checkpoint.pt").state_dict()
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, state[k]), k
+
+
+def test_disparity_only_run_uses_no_mask(tmp_path):
+    train(TrainConfig(out=str(tmp_path), reconstruction=False, consistency=False, **FAST))
+    for record in read_log(tmp_path):
+        assert record["mask_ratio"] == 0.0
+        assert "reconstruction" not in record and "consistency" not in record
+
+
+def test_lr_schedule_warms_up_then_decays_to_min():
+    cfg = TrainConfig(steps=100, warmup_steps=10, lr=1e-3, min_lr=1e-5)
+    lrs = [get_lr(s, cfg) for s in range(100)]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
+    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))
+    assert lrs[-1] == pytest.approx(1e-5, rel=0.05)
+
+
+def test_no_weight_decay_on_biases_and_norms():
+    from model import build_model
+
+    model = build_model("tiny")
+    decay, no_decay = param_groups(model, 0.05)
+    names = {id(p): n for n, p in model.named_parameters()}
+    assert all(p.ndim >= 2 and not names[id(p)].endswith(".bias") for p in decay["params"])
+    assert any(names[id(p)] == "enc_norm.weight" for p in no_decay["params"])
+    assert no_decay["weight_decay"] == 0.0
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(crop=(100, 128)), "multiples of 32"),
+    (dict(dataset="kitti2015"), "--data-root"),
+    (dict(precision="int8"), "precision"),
+    (dict(mask_min=0.6, mask_max=0.5), "r_min"),
+])
+def test_bad_configs_say_what_to_fix(change, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**{**FAST, **change})
+
+
+def test_unknown_config_fields_are_listed():
+    with pytest.raises(ValueError, match="unknown training config fields \\['bogus'\\]"):
+        TrainConfig.from_dict({"bogus": 1})
+
+
+def test_wrong_data_root_names_the_folder(tmp_path):
+    cfg = TrainConfig(out=str(tmp_path / "run"), dataset="folder",
+                      data_root=str(tmp_path / "missing"), **{k: v for k, v in FAST.items()})
+    with pytest.raises(FileNotFoundError, match="missing"):
+        train(cfg)
+
+
+def test_crop_larger_than_the_images_is_refused(tmp_path):
+    from PIL import Image
+
+    for side in ("left", "right"):
+        (tmp_path / "data" / side).mkdir(parents=True)
+        Image.new("RGB", (96, 48)).save(tmp_path / "data" / side / "a.png")
+    cfg = TrainConfig(out=str(tmp_path / "run"), dataset="folder",
+                      data_root=str(tmp_path / "data"), **FAST)
+    with pytest.raises(ValueError, match="crop"):
+        train(cfg)
+
+
+def test_resume_without_checkpoint_says_so(tmp_path):
+    with pytest.raises(FileNotFoundError, match="--resume"):
+        train(TrainConfig(out=str(tmp_path), **FAST), resume=True)
+
+
+def test_cli_train_with_config_file_and_flags(tmp_path, capsys):
+    config = tmp_path / "cfg.json"
+    config.write_text(json.dumps({"preset": "tiny", "steps": 50, "batch_size": 2,
+                                  "crop": [64, 128], "precision": "fp32"}))
+    rc = cli_main(["train", "--config", str(config), "--steps", "3", "--out",
+                   str(tmp_path / "run"), "--no-consistency", "--warmup-steps", "1"])
+    assert rc == 0
+    log = read_log(tmp_path / "run")
+    assert len(log) == 3 and "consistency" not in log[0]
+    assert (tmp_path / "run" / "model.safetensors").exists()
+
+
+def test_cli_train_bad_config_file_exits_2(tmp_path, capsys):
+    config = tmp_path / "cfg.json"
+    config.write_text('{"steps": 3, "typo_field": 1}')
+    assert cli_main(["train", "--config", str(config), "--out", str(tmp_path / "r")]) == 2
+    assert "typo_field" in capsys.readouterr().err
+
+
+@pytest.mark.e2e
+def test_two_process_gloo_torchrun(tmp_path):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "model.cli", "train", "--preset", "tiny", "--steps", "3", "--batch-size", "2",
+           "--crop", "64x128", "--precision", "fp32", "--warmup-steps", "1", "--threads", "1",
+           "--out", str(tmp_path / "ddp")]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    log = read_log(tmp_path / "ddp")
+    assert [r["step"] for r in log] == [1, 2, 3]
+    assert load_model(tmp_path / "ddp" / "model.safetensors").config.name == "tiny"
