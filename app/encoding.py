@@ -8,6 +8,8 @@ import io
 import numpy as np
 from PIL import Image
 
+from model.data.io import encode_kitti_disparity, encode_pfm
+
 
 def npy_bytes(array: np.ndarray) -> bytes:
     """The bytes of a `.npy` file holding `array` (readable with `numpy.load`)."""
@@ -30,22 +32,13 @@ def png_bytes(rgb: np.ndarray, compress_level: int = 1) -> bytes:
 
 
 def png16_bytes(disparity: np.ndarray) -> bytes:
-    """KITTI-style 16-bit PNG of an (H, W) disparity in px: value = round(d * 256), 0 = invalid."""
-    d = np.nan_to_num(disparity.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    coded = np.clip(np.round(d * 256.0), 0, 65535).astype(np.uint16)
-    coded[d <= 0] = 0
-    buf = io.BytesIO()
-    Image.fromarray(coded).save(buf, format="PNG")  # Pillow stores uint16 arrays as mode I;16
-    return buf.getvalue()
+    """KITTI-style 16-bit PNG of an (H, W) disparity in px: round(d * 256), 0 = invalid."""
+    return encode_kitti_disparity(disparity)
 
 
 def pfm_bytes(array: np.ndarray) -> bytes:
-    """A single-channel PFM file (little-endian float32, rows stored bottom to top)."""
-    a = np.asarray(array, dtype="<f4")
-    if a.ndim != 2:
-        raise ValueError(f"PFM needs an (H, W) array, got shape {a.shape}")
-    header = f"Pf\n{a.shape[1]} {a.shape[0]}\n-1.0\n".encode("ascii")
-    return header + np.ascontiguousarray(a[::-1]).tobytes()
+    """A PFM file (little-endian float32, rows stored bottom to top)."""
+    return encode_pfm(array)
 
 
 def finite_stats(array: np.ndarray) -> dict[str, float | None]:

@@ -30,7 +30,7 @@ def write_array_file(path: str | Path, values: np.ndarray, colorize: Callable) -
     suffix = path.suffix.lower()
     if suffix == ".npy":
         buf = io.BytesIO()
-        np.save(buf, values.astype(np.float32))
+        np.save(buf, values.astype(np.float32), allow_pickle=False)
         atomic_write_bytes(path, buf.getvalue())
     elif suffix == ".pfm":
         write_pfm(path, values.astype(np.float32))

@@ -103,8 +103,8 @@ def read_pfm(path: PathLike) -> np.ndarray:
     return np.ascontiguousarray(np.flipud(values.reshape(shape)))
 
 
-def write_pfm(path: PathLike, array: np.ndarray) -> None:
-    """Write (H, W) or (H, W, 1) as grey 'Pf', (H, W, 3) as colour 'PF', little-endian."""
+def encode_pfm(array: np.ndarray) -> bytes:
+    """PFM bytes of (H, W) or (H, W, 1) as grey 'Pf', (H, W, 3) as colour 'PF', little-endian."""
     array = np.asarray(array, dtype=np.float32)
     if array.ndim == 3 and array.shape[2] == 1:
         array = array[:, :, 0]
@@ -113,11 +113,19 @@ def write_pfm(path: PathLike, array: np.ndarray) -> None:
     elif array.ndim == 3 and array.shape[2] == 3:
         magic = b"PF"
     else:
-        raise ValueError(f"cannot write {path}: PFM needs (H, W) or (H, W, 3), got {array.shape}")
+        raise ValueError(f"PFM needs (H, W) or (H, W, 3), got {array.shape}")
     height, width = array.shape[:2]
     header = magic + f"\n{width} {height}\n-1.0\n".encode("ascii")
-    body = np.ascontiguousarray(np.flipud(array)).astype("<f4").tobytes()
-    atomic_write_bytes(path, header + body)
+    return header + np.ascontiguousarray(np.flipud(array)).astype("<f4").tobytes()
+
+
+def write_pfm(path: PathLike, array: np.ndarray) -> None:
+    """Write a PFM file atomically (see `encode_pfm`)."""
+    try:
+        data = encode_pfm(array)
+    except ValueError as err:
+        raise ValueError(f"cannot write {path}: {err}") from err
+    atomic_write_bytes(path, data)
 
 
 # --------------------------------------------------------------------------- KITTI PNG
@@ -136,19 +144,28 @@ def read_kitti_disparity(path: PathLike) -> np.ndarray:
     return disparity
 
 
-def write_kitti_disparity(path: PathLike, disparity: np.ndarray) -> None:
-    """Write (H, W) disparity in px as a KITTI uint16 PNG (d * 256).
+def encode_kitti_disparity(disparity: np.ndarray) -> bytes:
+    """KITTI uint16 PNG bytes of (H, W) disparity in px (d * 256).
 
     Non-finite or non-positive values become 0 (invalid); values above 255.996 px clip.
     """
     d = np.asarray(disparity, dtype=np.float64)
     if d.ndim != 2:
-        raise ValueError(f"cannot write {path}: disparity must be (H, W), got {d.shape}")
+        raise ValueError(f"disparity must be (H, W), got {d.shape}")
     valid = np.isfinite(d) & (d > 0)
     scaled = np.rint(np.where(valid, d, 0.0) * KITTI_SCALE)
     # A tiny positive disparity must not round to 0, which KITTI reads as "invalid".
     scaled = np.where(valid, np.clip(scaled, 1, _UINT16_MAX), 0).astype(np.uint16)
-    atomic_write_bytes(path, _encode_png(scaled, path))
+    return _encode_png(scaled, "KITTI disparity")
+
+
+def write_kitti_disparity(path: PathLike, disparity: np.ndarray) -> None:
+    """Write a KITTI uint16 disparity PNG atomically (see `encode_kitti_disparity`)."""
+    try:
+        data = encode_kitti_disparity(disparity)
+    except ValueError as err:
+        raise ValueError(f"cannot write {path}: {err}") from err
+    atomic_write_bytes(path, data)
 
 
 # --------------------------------------------------------------------------- images
