@@ -130,7 +130,10 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=8)
     parser.add_argument("--runs", default="runs/ablation")
     parser.add_argument("--force", action="store_true", help="retrain finished rows")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     args.crop = tuple(int(v) for v in args.crop.split("x"))
     tic = time.perf_counter()
 
