@@ -26,13 +26,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from model import Predictor, load_model
 from model.analysis_report import analyse_checkpoint, plot
-from model.data.batches import HELD_OUT_SEED
-from model.data.evalsets import EvalPair, real_pairs_with_gt, warped_photo_pairs
+from model.data.evalsets import EvalPair, real_pairs_with_gt, synthetic_pairs, warped_photo_pairs
 from model.metrics import MetricAccumulator
 from model.train import TrainConfig, train
 
@@ -85,21 +83,6 @@ def run_row(name: str, changes: dict, args: argparse.Namespace) -> Path:
     return final
 
 
-def synthetic_eval_pairs(count: int) -> list[EvalPair]:
-    from model.data.synthetic import SyntheticConfig, SyntheticStereo
-
-    gen = SyntheticStereo(SyntheticConfig(height=256, width=512))
-    pairs = []
-    for i in range(count):
-        b = gen.generate([HELD_OUT_SEED + 20_000 + i])
-        img = lambda t: (t[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-        gt = np.where(b["valid"][0].numpy(), b["disparity"][0].numpy(), np.inf)
-        pairs.append(
-            EvalPair(f"synthetic:{i}", img(b["left"]), img(b["right"]), gt.astype(np.float32))
-        )
-    return pairs
-
-
 def evaluate(checkpoint: Path, sets: dict[str, list[EvalPair]]) -> dict[str, dict]:
     predictor = Predictor(load_model(checkpoint), device="cpu", precision="bf16")
     results = {}
@@ -137,7 +120,7 @@ def main() -> None:
     args.crop = tuple(int(v) for v in args.crop.split("x"))
     tic = time.perf_counter()
 
-    sets = {"synthetic": synthetic_eval_pairs(args.scenes), "photos": warped_photo_pairs()}
+    sets = {"synthetic": synthetic_pairs(args.scenes, start=20_000), "photos": warped_photo_pairs()}
     real = real_pairs_with_gt()
     if real:
         sets["motorcycle"] = real

@@ -23,26 +23,10 @@ import numpy as np
 
 from model import Predictor, load_model
 from model.baselines import sgbm
-from model.data.batches import HELD_OUT_SEED
-from model.data.evalsets import EvalPair, real_pairs_with_gt, warped_photo_pairs
+from model.data.evalsets import EvalPair, real_pairs_with_gt, synthetic_pairs, warped_photo_pairs
 from model.metrics import MetricAccumulator
 
 KEYS = ("epe", "bad1", "bad2", "bad3")
-
-
-def synthetic_pairs(count: int, height: int = 384, width: int = 768) -> list[EvalPair]:
-    from model.data.synthetic import SyntheticConfig, SyntheticStereo
-
-    gen = SyntheticStereo(SyntheticConfig(height=height, width=width))
-    pairs = []
-    for i in range(count):
-        b = gen.generate([HELD_OUT_SEED + 10_000 + i])
-        to_img = lambda t: (t[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-        disp = b["disparity"][0].numpy().astype(np.float32)
-        pairs.append(EvalPair(f"synthetic:{i}", to_img(b["left"]), to_img(b["right"]),
-                              np.where(b["valid"][0].numpy(), disp, np.inf),
-                              b["noc"][0].numpy()))
-    return pairs
 
 
 def evaluate(pairs: list[EvalPair], predictor: Predictor) -> dict[str, dict[str, float]]:
@@ -81,7 +65,7 @@ def main() -> None:
     print(f"model: preset {meta['preset']}, {meta['params'] / 1e6:.2f}M params, "
           f"{meta.get('provenance', '')}")
     verdicts = []
-    sets = [("held-out synthetic scenes", synthetic_pairs(args.scenes)),
+    sets = [("held-out synthetic scenes", synthetic_pairs(args.scenes, 384, 768, start=10_000)),
             ("real photographs, known smooth disparity", warped_photo_pairs()),
             ("real stereo pairs with GT (evaluation only)", real_pairs_with_gt())]
     for title, pairs in sets:

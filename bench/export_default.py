@@ -20,20 +20,15 @@ import torch
 
 from model import Predictor, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
-from model.data.batches import HELD_OUT_SEED
-from model.data.synthetic import SyntheticConfig, SyntheticStereo
+from model.data.evalsets import synthetic_pairs
 from model.metrics import MetricAccumulator
 
 
 def held_out_epe(model, scenes: int) -> float:
-    gen = SyntheticStereo(SyntheticConfig(height=256, width=512))
     predictor = Predictor(model, device="cpu", precision="fp32")
     acc = MetricAccumulator()
-    for i in range(scenes):
-        b = gen.generate([HELD_OUT_SEED + 30_000 + i])
-        img = lambda t: (t[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-        gt = np.where(b["valid"][0].numpy(), b["disparity"][0].numpy(), np.inf)
-        acc.add(predictor.predict(img(b["left"]), img(b["right"])).disparity, gt)
+    for pair in synthetic_pairs(scenes, start=30_000):
+        acc.add(predictor.predict(pair.left, pair.right).disparity, pair.disparity)
     return acc.aggregate("pixel")["epe"]
 
 

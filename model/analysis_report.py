@@ -39,8 +39,12 @@ def analyse_checkpoint(checkpoint: str | None, pairs) -> tuple[str, dict]:
 
     model = load_model(checkpoint)
     size = model.config.crop
-    runs = [analyse_pair(model, _tensors(l, size), _tensors(r, size)) for l, r in pairs]
-    mean = lambda values: np.mean(values, axis=0).tolist()
+    runs = [analyse_pair(model, _tensors(left, size), _tensors(right, size))
+            for left, right in pairs]
+
+    def mean(values: list) -> list:
+        return np.mean(values, axis=0).tolist()
+
     summary = {
         "attention_distance": {k: mean([r["attention_distance"][k] for r in runs])
                                for k in runs[0]["attention_distance"]},

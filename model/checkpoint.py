@@ -21,13 +21,14 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from torch import Tensor
 
-from .config import ModelConfig, get_preset, PRESETS
+from .config import PRESETS, ModelConfig, get_preset
 from .network import UniTT
 
 FORMAT_VERSION = 1
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 DEFAULT_CHECKPOINT = WEIGHTS_DIR / "default.safetensors"
-CROCO_LICENCE = "CC BY-NC-SA 4.0 (CroCo v2 / CroCo-Stereo weights by NAVER LABS Europe; non-commercial)"
+CROCO_LICENCE = ("CC BY-NC-SA 4.0 (CroCo v2 / CroCo-Stereo weights by NAVER LABS Europe; "
+                 "non-commercial)")
 PROJECT_LICENCE = "MIT (trained from scratch by this project)"
 
 # Released CroCo-Stereo state dicts hold each of these tensors twice, under two names.

@@ -18,7 +18,8 @@ def _crop(text: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"crop must look like HxW, e.g. 192x384, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"crop must look like HxW, e.g. 192x384, got {text!r}") from None
     return h, w
 
 
@@ -131,8 +132,8 @@ def _load_config_file(path: str) -> dict:
 _TRAIN_FLAGS = ("preset", "init", "dataset", "data_root", "texture_dir", "steps", "batch_size",
                 "grad_accum", "crop", "lr", "warmup_steps", "precision", "mask_mean",
                 "mask_std", "mask_min", "mask_max", "disparity", "reconstruction",
-                "consistency", "gate_threshold", "seed", "device", "val_every", "ckpt_every", "log_every",
-                "threads", "out")
+                "consistency", "gate_threshold", "seed", "device", "val_every", "ckpt_every",
+                "log_every", "threads", "out")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -207,13 +208,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
     model = load_model(args.checkpoint)
     predictor = Predictor(model, device=args.device, precision=args.precision,
                           tile_overlap=args.tile_overlap, max_side=args.max_side)
-    bar = lambda it: tqdm(it, total=len(dataset), desc=args.dataset, unit="pair", disable=None)
-    samples = lambda: (dataset[i] for i in range(len(dataset)))  # read lazily, per method
-    results = [evaluate_method(f"unitt ({model.config.name})",
-                               lambda l, r: predictor.predict(l, r).disparity, samples(), bar)]
+    def bar(items):
+        return tqdm(items, total=len(dataset), desc=args.dataset, unit="pair", disable=None)
+
+    def samples():  # read lazily, once per method
+        return (dataset[i] for i in range(len(dataset)))
+
+    def unitt(left, right):
+        return predictor.predict(left, right).disparity
+
+    def classical(left, right):
+        return sgbm(left, right, args.sgbm_max_disparity)
+
+    results = [evaluate_method(f"unitt ({model.config.name})", unitt, samples(), bar)]
     if args.baseline == "sgbm":
-        results.append(evaluate_method("sgbm", lambda l, r: sgbm(l, r, args.sgbm_max_disparity),
-                                       samples(), bar))
+        results.append(evaluate_method("sgbm", classical, samples(), bar))
     header = (f"`unitt eval --dataset {args.dataset}` on {len(dataset)} pairs from {args.root}; "
               f"checkpoint {model.metadata.get('path') or model.metadata['provenance']}")
     print(markdown_table(results, "pixel"))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -93,7 +94,11 @@ class DPT(nn.Module):
         path = s.refinenet3(path, l3)
         path = s.refinenet2(path, l2)
         path = s.refinenet1(path, l1)  # (B, F, H/2, W/2)
-        return self.head(path)
+        features = self.head[:-1](path)  # (B, last_dim, H, W)
+        # The last 1x1 conv runs in fp32 even under autocast: bf16 would round disparities
+        # of 16-32 px to steps of 0.125 px. It is tiny (last_dim -> 2 channels).
+        with torch.autocast(features.device.type, enabled=False):
+            return self.head[-1](features.float())
 
 
 class DisparityHead(nn.Module):

@@ -7,6 +7,7 @@ so that released checkpoints load strictly.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 import torch.nn.functional as F
@@ -21,6 +22,38 @@ class RotaryPositions:
 
     cos: Tensor
     sin: Tensor
+
+    @cached_property
+    def token_major(self) -> tuple[Tensor, Tensor]:
+        """cos and sign-folded sin as (B or 1, N, 1, head_dim) views, for `rope_tokens`.
+
+        rotate_half(t) * sin == swap_halves_2d(t) * signed_sin with signed_sin = sin times
+        (-1, +1) per quarter, which saves the negation and one pass over t.
+        """
+        sin = self.sin.unflatten(-1, (2, 2, self.sin.shape[-1] // 4))  # (..., axis, half, D/2)
+        signed_sin = torch.stack((-sin[..., 0, :], sin[..., 1, :]), dim=-2).flatten(-3)
+        return self.cos.transpose(1, 2), signed_sin.transpose(1, 2)
+
+
+def swap_halves_2d(t: Tensor) -> Tensor:
+    """[t1, t2] -> [t2, t1] within the y half and the x half of the last axis (no sign)."""
+    t4 = t.unflatten(-1, (2, 2, t.shape[-1] // 4))  # (..., axis, half, D/2)
+    return torch.stack((t4[..., 1, :], t4[..., 0, :]), dim=-2).flatten(-3)  # 2x faster than flip
+
+
+def rope_tokens(t: Tensor, rp: RotaryPositions) -> Tensor:
+    """`apply_rope` for token-major t (B, N, heads, head_dim) or (B, N, G, heads, head_dim).
+
+    Token-major is the layout the projections produce, so q and k are rotated straight
+    from the qkv output (one pass for both), and attention then reads them as strided
+    (B, heads, N, head_dim) views; its output comes back token-major too, so merging the
+    heads needs no copy. Same numbers as `apply_rope` up to float rounding.
+    """
+    cos, signed_sin = rp.token_major  # (B or 1, N, 1, head_dim)
+    if t.dim() == 5:
+        cos, signed_sin = cos[:, :, None], signed_sin[:, :, None]
+    out = t * cos
+    return out.addcmul_(swap_halves_2d(t), signed_sin)
 
 
 def rotate_half_2d(t: Tensor) -> Tensor:
@@ -90,9 +123,10 @@ class Attention(nn.Module):
     def forward(self, x: Tensor, rp: RotaryPositions,
                 return_attn: bool = False) -> tuple[Tensor, Tensor | None]:
         B, N, C = x.shape
-        qkv = self.qkv(x).view(B, N, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)  # each (B, heads, N, head_dim)
-        out, attn = _attend(apply_rope(q, rp), apply_rope(k, rp), v, return_attn)
+        qkv = self.qkv(x).view(B, N, 3, self.heads, C // self.heads)
+        q, k = rope_tokens(qkv[:, :, :2], rp).transpose(1, 3).unbind(2)  # (B, heads, N, hd)
+        v = qkv[:, :, 2].transpose(1, 2)
+        out, attn = _attend(q, k, v, return_attn)
         return self.proj(out.transpose(1, 2).reshape(B, N, C)), attn
 
 
@@ -109,14 +143,14 @@ class CrossAttention(nn.Module):
 
     def _split(self, t: Tensor) -> Tensor:
         B, N, C = t.shape
-        return t.view(B, N, self.heads, C // self.heads).transpose(1, 2)  # (B, heads, N, hd)
+        return t.view(B, N, self.heads, C // self.heads)  # (B, N, heads, hd)
 
     def forward(self, x: Tensor, y: Tensor, rp_x: RotaryPositions, rp_y: RotaryPositions,
                 return_attn: bool = False) -> tuple[Tensor, Tensor | None]:
         B, N, C = x.shape
-        q = apply_rope(self._split(self.projq(x)), rp_x)
-        k = apply_rope(self._split(self.projk(y)), rp_y)
-        out, attn = _attend(q, k, self._split(self.projv(y)), return_attn)
+        q = rope_tokens(self._split(self.projq(x)), rp_x).transpose(1, 2)  # (B, heads, N, hd)
+        k = rope_tokens(self._split(self.projk(y)), rp_y).transpose(1, 2)
+        out, attn = _attend(q, k, self._split(self.projv(y)).transpose(1, 2), return_attn)
         return self.proj(out.transpose(1, 2).reshape(B, N, C)), attn
 
 

@@ -49,7 +49,7 @@ def stitch(values: Tensor, weights: Tensor, windows: list[tuple[int, int]],
         raise ValueError(f"{len(windows)} windows for {T} tiles")
     acc = values.new_zeros(C, *shape)
     norm = values.new_zeros(1, *shape)
-    for (y, x), v, w in zip(windows, values, weights):
+    for (y, x), v, w in zip(windows, values, weights, strict=True):
         acc[:, y:y + th, x:x + tw] += v * w
         norm[:, y:y + th, x:x + tw] += w
     if (norm == 0).any():

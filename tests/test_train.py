@@ -59,7 +59,7 @@ def test_resume_continues_with_the_same_next_loss(tmp_path):
     train(TrainConfig(out=str(tmp_path / "b"), **FAST), resume=True)
     resumed = read_log(tmp_path / "b")
     assert [r["step"] for r in resumed] == [1, 2, 3, 4, 5, 6]
-    for a, b in zip(reference, resumed):
+    for a, b in zip(reference, resumed, strict=True):
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-5, abs=1e-6)
 
 
@@ -84,7 +84,7 @@ def test_lr_schedule_warms_up_then_decays_to_min():
     cfg = TrainConfig(steps=100, warmup_steps=10, lr=1e-3, min_lr=1e-5)
     lrs = [get_lr(s, cfg) for s in range(100)]
     assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
-    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))
+    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:], strict=False))
     assert lrs[-1] == pytest.approx(1e-5, rel=0.05)
 
 

@@ -27,6 +27,26 @@ class EvalPair:
     noc: np.ndarray | None = None  # (H, W) bool
 
 
+def synthetic_pairs(count: int, height: int = 256, width: int = 512, start: int = 0
+                    ) -> list[EvalPair]:
+    """Held-out synthetic scenes (seeds HELD_OUT_SEED + start + i, never used in training)."""
+    from .batches import HELD_OUT_SEED, single_thread
+    from .synthetic import SyntheticConfig, SyntheticStereo
+
+    gen = SyntheticStereo(SyntheticConfig(height=height, width=width))
+    def to_image(t):
+        return (t[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+
+    pairs = []
+    for i in range(count):
+        with single_thread():
+            b = gen.generate([HELD_OUT_SEED + start + i])
+        gt = np.where(b["valid"][0].numpy(), b["disparity"][0].numpy(), np.inf)
+        pairs.append(EvalPair(f"synthetic:{start + i}", to_image(b["left"]),
+                              to_image(b["right"]), gt.astype(np.float32), b["noc"][0].numpy()))
+    return pairs
+
+
 def smooth_disparity_field(height: int, width: int, seed: int, max_disparity: float
                            ) -> np.ndarray:
     """A smooth positive field: a slanted plane plus a few wide bumps; |dd/dx| < 0.5."""
