@@ -75,6 +75,9 @@ def plot(kind: str, results: dict[str, dict], path: Path) -> None:
             values = res["fourier_high_minus_low"]
             ax.plot(range(1, len(values) + 1), values, marker="o", label=label)
             ax.set(xlabel="decoder block", ylabel="Δ log amplitude (f=π minus f=0)")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
