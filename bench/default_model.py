@@ -20,6 +20,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from model import Predictor, load_model
 from model.baselines import sgbm
@@ -77,16 +78,20 @@ def main() -> None:
     pair = real_pairs_with_gt() or warped_photo_pairs()
     left = cv2.resize(pair[0].left, (741, 500))
     right = cv2.resize(pair[0].right, (741, 500))
-    predictor.predict(left, right)  # warm-up
-    times = []
-    for _ in range(3):
-        t = time.perf_counter()
-        predictor.predict(left, right)
-        times.append(time.perf_counter() - t)
+    for precision in ("fp32", "bf16"):
+        timer = Predictor(model, device="cpu", precision=precision,
+                          tile_overlap=args.tile_overlap)
+        timer.predict(left, right)  # warm-up
+        times = []
+        for _ in range(3):
+            t = time.perf_counter()
+            timer.predict(left, right)
+            times.append(time.perf_counter() - t)
+        print(f"\nseconds per 741x500 pair ({precision}, overlap {args.tile_overlap}, "
+              f"{torch.get_num_threads()} threads): {min(times):.3f} "
+              f"(target < 1 s: {'met' if min(times) < 1 else 'NOT met'})")
     path = meta.get("path")
     size = Path(path).stat().st_size / 1e6 if path else float("nan")
-    print(f"\nseconds per 741x500 pair ({args.precision}, overlap {args.tile_overlap}): "
-          f"{min(times):.3f} (target < 1 s: {'met' if min(times) < 1 else 'NOT met'})")
     print(f"size on disk: {size:.1f} MB ({path})")
     print(f"beats SGBM on all evaluated sets: {'yes' if all(verdicts) else 'NO'}")
 

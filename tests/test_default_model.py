@@ -1,0 +1,66 @@
+"""The embedded default checkpoint: present, intact, and giving sensible output."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model import Predictor, load_model
+from model.checkpoint import DEFAULT_CHECKPOINT, file_sha256
+from model.data.io import read_image
+
+STATIC = Path(__file__).resolve().parent.parent / "static" / "examples"
+CARD = DEFAULT_CHECKPOINT.with_suffix(".json")
+
+
+def test_default_weights_match_their_recorded_hash():
+    recorded = json.loads(CARD.read_text())["sha256"]
+    assert file_sha256(DEFAULT_CHECKPOINT) == recorded
+    assert DEFAULT_CHECKPOINT.stat().st_size < 50e6
+
+
+def test_default_loads_with_its_provenance_and_licence():
+    model = load_model()
+    assert model.metadata["sha256"] == json.loads(CARD.read_text())["sha256"]
+    assert "embedded default" in model.metadata["provenance"]
+    assert model.metadata["licence"].startswith("MIT")
+    assert load_model("default").config == model.config
+
+
+def test_default_gives_a_finite_disparity_of_the_right_size_on_the_sample_pair():
+    left = read_image(STATIC / "pair1_left.png")
+    right = read_image(STATIC / "pair1_right.png")
+    result = Predictor(load_model(), device="cpu").predict(left, right)
+    assert result.disparity.shape == left.shape[:2]
+    assert np.isfinite(result.disparity).all() and np.isfinite(result.uncertainty).all()
+    assert (result.uncertainty > 0).all()
+
+
+def test_default_model_card_exists_and_names_the_recipe():
+    card = DEFAULT_CHECKPOINT.with_suffix(".md").read_text()
+    for needle in ("model/recipes/default.json", "tiny", "synthetic", "MIT"):
+        assert needle in card
+
+
+@pytest.mark.slow
+def test_default_is_trained_not_noise_on_held_out_synthetic_scenes():
+    """EPE well below a per-scene constant guess (the GT median) and a random network."""
+    from model import build_model
+    from model.data.evalsets import synthetic_pairs
+    from model.metrics import MetricAccumulator
+
+    trained = Predictor(load_model(), device="cpu")
+    random = Predictor(build_model("tiny"), device="cpu")
+    acc = {"trained": MetricAccumulator(), "constant": MetricAccumulator(),
+           "random": MetricAccumulator()}
+    for pair in synthetic_pairs(4, 192, 384, start=99):
+        gt = pair.disparity
+        acc["trained"].add(trained.predict(pair.left, pair.right).disparity, gt)
+        acc["random"].add(random.predict(pair.left, pair.right).disparity, gt)
+        acc["constant"].add(np.full_like(gt, np.median(gt[np.isfinite(gt)])), gt)
+    epe = {k: a.aggregate("pixel")["epe"] for k, a in acc.items()}
+    assert epe["trained"] < 0.8 * epe["constant"], epe
+    assert epe["trained"] < 0.5 * epe["random"], epe
