@@ -95,10 +95,11 @@ class DPT(nn.Module):
         path = s.refinenet2(path, l2)
         path = s.refinenet1(path, l1)  # (B, F, H/2, W/2)
         features = self.head[:-1](path)  # (B, last_dim, H, W)
-        # The last 1x1 conv runs in fp32 even under autocast: bf16 would round disparities
-        # of 16-32 px to steps of 0.125 px. It is tiny (last_dim -> 2 channels).
+        # The last 1x1 conv runs in the weights' precision (fp32) even under autocast: bf16
+        # would round disparities of 16-32 px to steps of 0.125 px. It is tiny (-> 2 channels).
+        last = self.head[-1]
         with torch.autocast(features.device.type, enabled=False):
-            return self.head[-1](features.float())
+            return last(features.to(last.weight.dtype))
 
 
 class DisparityHead(nn.Module):

@@ -1,0 +1,381 @@
+"""Inference speed of the presets on this machine's CPU, against its own matmul peak.
+
+For each preset: GFLOP per 352x704 tile (torch.utils.flop_counter, CPU flash attention
+included), seconds per tile in fp32 and bf16, the share of this machine's matmul peak
+(square 4096 GEMMs, measured in the same run), seconds per 741x500 pair (Middlebury
+"Motorcycle" from scikit-image where installed) through the Predictor (overlap 0.7, tiles
+of the preset's crop, plus 352x704 tiles for the small presets), the bf16-fp32 disparity
+difference and the peak resident memory. Ends with one verdict line per target.
+
+    python bench/inference.py                       # every preset except `large`
+    python bench/inference.py --presets base --repeats 5 --threads 2
+    python bench/inference.py --presets all         # `large` too (several minutes)
+
+Times are the minimum over --repeats runs (median in brackets): the machine may be shared,
+and the minimum is the least disturbed run. A tile is one forward of a batch of one, as the
+Predictor runs it (no_grad, conv weights channels-last, bf16 autocast); "bf16 cold" is a
+tile in a fresh autocast region, so it includes casting the weights to bf16, which the
+Predictor does once per call. Networks are randomly initialised unless --checkpoint is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from model import PRESETS, Predictor, build_model, load_model  # noqa: E402
+from model.data.evalsets import real_pairs_with_gt  # noqa: E402
+from model.tiling import tile_windows  # noqa: E402
+
+BASE_TILE = (352, 704)
+PAIR_SIZE = (500, 741)  # (H, W) of the reference pair
+PAIR_OVERLAP = 0.7
+PEAK_SIZE = 4096
+# The same ViT-B/Base tile and pair in the original CroCo code, on this machine (the issue).
+CROCO_REFERENCE = {"tile_fp32": 5.0, "tile_bf16": 1.8, "pair_fp32": 31.0, "gflop": 871}
+TARGETS = {"fp32_peak": 0.70, "bf16_peak": 0.45, "bf16_px": 0.05, "small_pair_s": 1.0}
+SLOW_PRESETS = ("large",)
+
+
+@dataclass
+class Timing:
+    """Seconds of `repeats` runs."""
+
+    runs: list[float]
+
+    @property
+    def best(self) -> float:
+        return min(self.runs)
+
+    def __str__(self) -> str:
+        return f"{self.best:.3f} ({statistics.median(self.runs):.3f})"
+
+
+@dataclass
+class TileResult:
+    preset: str
+    size: tuple[int, int]
+    gflop: float
+    fp32: Timing
+    bf16: Timing
+    bf16_cold: Timing
+
+
+@dataclass
+class PairResult:
+    preset: str
+    tile: tuple[int, int]
+    tiles: int
+    batch_size: int
+    fp32: Timing
+    bf16: Timing
+    bf16_error_px: float  # mean |d_bf16 - d_fp32|
+    mean_disparity_px: float  # mean |d_fp32|, for scale
+    peak_mib: dict[str, float] = field(default_factory=dict)
+
+
+def timed(fn: Callable[[], object], repeats: int) -> Timing:
+    runs = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        runs.append(time.perf_counter() - start)
+    return Timing(runs)
+
+
+# ------------------------------------------------------------------ machine peak
+def matmul_peak(dtype: torch.dtype, repeats: int, n: int = PEAK_SIZE) -> tuple[float, Timing]:
+    """Best GFLOP/s of an n x n by n x n matmul (one warm-up first)."""
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    a @ b
+    timing = timed(lambda: a @ b, max(repeats, 3))
+    return 2 * n**3 / timing.best / 1e9, timing
+
+
+# ------------------------------------------------------------------ resident memory
+def reset_peak_rss() -> bool:
+    """Reset the kernel's resident-set high-water mark (Linux); False where unsupported."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss_mib() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+# ------------------------------------------------------------------ per tile
+def _cpu_flash_flop(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+def tile_gflop(model: torch.nn.Module, size: tuple[int, int]) -> float:
+    """GFLOP of one forward on a (1, 3, H, W) pair; counts the CPU flash-attention kernel."""
+    # torch's table covers the CUDA attention kernels only; the CPU one has the same formula.
+    mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_flash_flop}
+    counter = FlopCounterMode(display=False, custom_mapping=mapping)
+    left, right = torch.randn(1, 3, *size), torch.randn(1, 3, *size)
+    with torch.no_grad(), counter:
+        model(left, right)
+    return counter.get_total_flops() / 1e9
+
+
+def time_tile(model: torch.nn.Module, size: tuple[int, int], repeats: int) -> TileResult:
+    left, right = torch.randn(1, 3, *size), torch.randn(1, 3, *size)
+
+    def forward() -> None:
+        model(left, right)
+
+    with torch.no_grad():
+        forward()  # warm-up: oneDNN primitives, RoPE tables
+        fp32 = timed(forward, repeats)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            forward()  # warm-up, and the weights' bf16 copies for this region
+            bf16 = timed(forward, repeats)
+
+        def cold() -> None:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                forward()
+
+        bf16_cold = timed(cold, repeats)
+    return TileResult(model.config.name, size, tile_gflop(model, size), fp32, bf16, bf16_cold)
+
+
+# ------------------------------------------------------------------ per pair
+def synthetic_pair(size: tuple[int, int], shift: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """A textured left view and its right view shifted by `shift` px (x_right = x_left - d)."""
+    h, w = size
+    rng = np.random.default_rng(0)
+    coarse = rng.integers(0, 256, (h // 8 + 2, (w + shift) // 8 + 2, 3), dtype=np.uint8)
+    texture = np.kron(coarse, np.ones((8, 8, 1), dtype=np.uint8))[:h, :w + shift]
+    noise = rng.integers(0, 32, texture.shape, dtype=np.uint8)
+    image = np.clip(texture.astype(np.int16) + noise - 16, 0, 255).astype(np.uint8)
+    return image[:, shift:].copy(), image[:, :-shift].copy()
+
+
+def reference_pair() -> tuple[np.ndarray, np.ndarray, str]:
+    """Middlebury "Motorcycle" (741x500, shipped by scikit-image) or a synthetic stand-in."""
+    real = [p for p in real_pairs_with_gt() if p.left.shape[:2] == PAIR_SIZE]
+    if real:
+        return real[0].left, real[0].right, real[0].name
+    return (*synthetic_pair(PAIR_SIZE), "synthetic texture shifted by 12 px")
+
+
+def time_pair(model: torch.nn.Module, pair: tuple[np.ndarray, np.ndarray], repeats: int,
+              batch_size: int | None, tile: tuple[int, int] | None = None) -> PairResult:
+    """Predictor.predict on the pair, fp32 then bf16; tile None = the preset's crop."""
+    left, right = pair
+    results, timings, peaks = {}, {}, {}
+    for precision in ("fp32", "bf16"):
+        options = {} if batch_size is None else {"batch_size": batch_size}
+        predictor = Predictor(model, device="cpu", precision=precision, tile_size=tile,
+                              tile_overlap=PAIR_OVERLAP, **options)
+        predictor.predict(left, right)  # warm-up
+        reset_peak_rss()
+        timings[precision] = timed(lambda p=predictor: results.__setitem__(
+            p.precision, p.predict(left, right)), repeats)
+        peaks[precision] = peak_rss_mib()
+    tile = predictor.tile_size
+    d32, d16 = results["fp32"].disparity, results["bf16"].disparity
+    return PairResult(model.config.name, tile, len(tile_windows(*PAIR_SIZE, tile, PAIR_OVERLAP)),
+                      predictor.batch_size, timings["fp32"], timings["bf16"],
+                      float(np.abs(d16 - d32).mean()), float(np.abs(d32).mean()), peaks)
+
+
+# ------------------------------------------------------------------ report
+def _size(s: tuple[int, int]) -> str:
+    return f"{s[0]}x{s[1]}"
+
+
+def print_tiles(tiles: list[TileResult], peak32: float, peak16: float) -> None:
+    print("\nPer tile (batch 1; s = min (median) of the repeats; % = achieved GFLOP/s over "
+          "the matmul peak)")
+    head = (f"{'preset':15s} {'tile HxW':>9s} {'GFLOP':>7s} | {'fp32 s':>15s} {'GFLOP/s':>7s} "
+            f"{'%peak':>6s} | {'bf16 s':>15s} {'GFLOP/s':>7s} {'%peak':>6s} | {'bf16 cold s':>15s}")
+    print(head + "\n" + "-" * len(head))
+    for t in tiles:
+        r32, r16 = t.gflop / t.fp32.best, t.gflop / t.bf16.best
+        print(f"{t.preset:15s} {_size(t.size):>9s} {t.gflop:7.1f} | {str(t.fp32):>15s} "
+              f"{r32:7.0f} {100 * r32 / peak32:5.1f}% | {str(t.bf16):>15s} {r16:7.0f} "
+              f"{100 * r16 / peak16:5.1f}% | {str(t.bf16_cold):>15s}")
+
+
+def print_pairs(pairs: list[PairResult]) -> None:
+    print(f"\nPer {PAIR_SIZE[1]}x{PAIR_SIZE[0]} pair (Predictor.predict, overlap {PAIR_OVERLAP}, "
+          "tiles of the preset's crop; peak = resident set high-water mark during the runs, "
+          "weights included)")
+    head = (f"{'preset':15s} {'tile HxW':>9s} {'tiles':>5s} {'batch':>5s} | {'fp32 s':>15s} "
+            f"{'s/tile':>6s} | {'bf16 s':>15s} {'s/tile':>6s} | {'|bf16-fp32| px':>14s} "
+            f"{'mean |d| px':>11s} | {'peak MiB fp32/bf16':>18s}")
+    print(head + "\n" + "-" * len(head))
+    for p in pairs:
+        peaks = f"{p.peak_mib['fp32']:.0f} / {p.peak_mib['bf16']:.0f}"
+        print(f"{p.preset:15s} {_size(p.tile):>9s} {p.tiles:5d} {p.batch_size:5d} | "
+              f"{str(p.fp32):>15s} {p.fp32.best / p.tiles:6.3f} | {str(p.bf16):>15s} "
+              f"{p.bf16.best / p.tiles:6.3f} | {p.bf16_error_px:14.5f} "
+              f"{p.mean_disparity_px:11.3f} | {peaks:>18s}")
+
+
+def verdicts(tiles: list[TileResult], pairs: list[PairResult], peak32: float, peak16: float,
+             trained: tuple[str, ...] = ()) -> list[str]:
+    """One line per target; `trained` names the presets that run real (not random) weights."""
+    def line(ok: bool, text: str) -> str:
+        return f"[{'met' if ok else 'NOT met'}] {text}"
+
+    out = []
+    base = next((t for t in tiles if t.preset == "base" and t.size == BASE_TILE), None)
+    if base is None:
+        out.append("[not measured] base targets: run with --presets including base")
+    else:
+        f32, f16 = base.gflop / base.fp32.best / peak32, base.gflop / base.bf16.best / peak16
+        out.append(line(f32 >= TARGETS["fp32_peak"],
+                        f"base fp32 >= {TARGETS['fp32_peak']:.0%} of the fp32 matmul peak: "
+                        f"{f32:.1%} ({base.gflop / base.fp32.best:.0f} of {peak32:.0f} GFLOP/s, "
+                        f"{base.fp32.best:.2f} s/tile; CroCo {CROCO_REFERENCE['tile_fp32']} s)"))
+        out.append(line(f16 >= TARGETS["bf16_peak"],
+                        f"base bf16 >= {TARGETS['bf16_peak']:.0%} of the bf16 matmul peak: "
+                        f"{f16:.1%} ({base.gflop / base.bf16.best:.0f} of {peak16:.0f} GFLOP/s, "
+                        f"{base.bf16.best:.2f} s/tile, {base.bf16_cold.best:.2f} s cold; "
+                        f"CroCo {CROCO_REFERENCE['tile_bf16']} s)"))
+    for p in pairs:
+        if (p.preset != "base" and p.preset not in trained) or p.tile != PRESETS[p.preset].crop:
+            continue
+        note = "" if p.preset in trained else " (random weights: a weak check, see --checkpoint)"
+        out.append(line(p.bf16_error_px <= TARGETS["bf16_px"],
+                        f"{p.preset} bf16 disparity within {TARGETS['bf16_px']} px mean of fp32: "
+                        f"{p.bf16_error_px:.4f} px on the {PAIR_SIZE[1]}x{PAIR_SIZE[0]} pair, "
+                        f"mean |d| {p.mean_disparity_px:.2f} px{note}"))
+    base_pair = next((p for p in pairs if p.preset == "base"), None)
+    if base_pair is not None:
+        out.append(f"[info] base {PAIR_SIZE[1]}x{PAIR_SIZE[0]} pair: fp32 "
+                   f"{base_pair.fp32.best:.1f} s (CroCo {CROCO_REFERENCE['pair_fp32']} s), "
+                   f"bf16 {base_pair.bf16.best:.1f} s")
+    for p in pairs:
+        if p.preset in ("tiny", "small") and p.tile == PRESETS[p.preset].crop:
+            fast = [name for name, t in (("fp32", p.fp32), ("bf16", p.bf16))
+                    if t.best < TARGETS["small_pair_s"]]
+            out.append(line(bool(fast),
+                            f"{p.preset} {PAIR_SIZE[1]}x{PAIR_SIZE[0]} pair under "
+                            f"{TARGETS['small_pair_s']:.0f} s ({' and '.join(fast) or 'neither'} "
+                            f"precision): fp32 {p.fp32.best:.2f} s, bf16 {p.bf16.best:.2f} s, "
+                            f"{p.tiles} tiles of {_size(p.tile)}"))
+    return out
+
+
+# ------------------------------------------------------------------ main
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--presets", default=",".join(p for p in PRESETS if p not in SLOW_PRESETS),
+                        help="comma-separated preset names, or 'all' (default: all but large)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per measurement")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch intra-op threads (default: torch's choice)")
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help="tiles per forward for the pair (default: the Predictor's)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="weights for the preset they belong to (else random init)")
+    parser.add_argument("--no-pairs", action="store_true", help="skip the 741x500 pairs")
+    return parser.parse_args(argv)
+
+
+@dataclass
+class PresetResult:
+    tiles: list[TileResult]
+    pairs: list[PairResult]
+    peaks: dict[str, float]  # GFLOP/s measured just before this preset, fp32 and bf16
+
+
+def measure_preset(name: str, args: argparse.Namespace) -> PresetResult:
+    """Everything about one preset; runs in its own process so its peak memory is its own."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = build_model(name)
+    if args.checkpoint:
+        loaded = load_model(args.checkpoint)
+        if loaded.config.name == name:
+            model = loaded
+    predictor = Predictor(model, device="cpu")  # the Predictor's layout (channels-last)
+    peaks = {"fp32": matmul_peak(torch.float32, args.repeats)[0],
+             "bf16": matmul_peak(torch.bfloat16, args.repeats)[0]}
+    sizes = [BASE_TILE] if model.config.crop == BASE_TILE else [model.config.crop, BASE_TILE]
+    tiles, pairs = [], []
+    for size in sizes:
+        tiles.append(time_tile(predictor.model, size, args.repeats))
+        print(f"  {name} {_size(size)} tile done", file=sys.stderr, flush=True)
+    if not args.no_pairs:
+        pair = reference_pair()
+        for tile in sizes:  # the preset's own tiles first, then 352x704 tiles
+            pairs.append(time_pair(predictor.model, pair[:2], args.repeats, args.batch_size,
+                                   tile))
+            print(f"  {name} pair ({_size(tile)} tiles) done", file=sys.stderr, flush=True)
+    return PresetResult(tiles, pairs, peaks)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    names = list(PRESETS) if args.presets == "all" else [p.strip() for p in args.presets.split(",")]
+    unknown = [n for n in names if n not in PRESETS]
+    if unknown:
+        raise SystemExit(f"unknown presets {unknown}; known: {', '.join(PRESETS)}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    trained = (load_model(args.checkpoint).config.name,) if args.checkpoint else ()
+
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU capability "
+          f"{torch.backends.cpu.get_cpu_capability()}, repeats {args.repeats}")
+    peak32, t32 = matmul_peak(torch.float32, args.repeats)
+    peak16, t16 = matmul_peak(torch.bfloat16, args.repeats)
+    print(f"matmul peak at start ({PEAK_SIZE}^2, best of {len(t32.runs)}): fp32 {peak32:.0f} "
+          f"GFLOP/s, bf16 {peak16:.0f} GFLOP/s (s per GEMM, min (median): fp32 {t32}, bf16 {t16})")
+    print(f"pair: {reference_pair()[2]}")
+    skipped = [p for p in PRESETS if p not in names]
+    if skipped:
+        print(f"skipped presets: {', '.join(skipped)} (pass --presets all or name them; "
+              "`large` takes several minutes)")
+
+    tiles, pairs = [], []
+    peaks32, peaks16 = [peak32], [peak16]
+    for name in names:  # a fresh process per preset, one after the other
+        with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
+            result = pool.submit(measure_preset, name, args).result()
+        tiles += result.tiles
+        pairs += result.pairs
+        peaks32.append(result.peaks["fp32"])
+        peaks16.append(result.peaks["bf16"])
+    # The best peak seen anywhere in the run: the conservative denominator.
+    peak32, peak16 = max(peaks32), max(peaks16)
+    print(f"matmul peak used: fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s (best of "
+          f"{len(peaks32)} measurements: {', '.join(f'{p:.0f}' for p in peaks32)} / "
+          f"{', '.join(f'{p:.0f}' for p in peaks16)})")
+
+    print_tiles(tiles, peak32, peak16)
+    if pairs:
+        print_pairs(pairs)
+    print()
+    for text in verdicts(tiles, pairs, peak32, peak16, trained):
+        print(text)
+
+
+if __name__ == "__main__":
+    main()
