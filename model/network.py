@@ -14,7 +14,7 @@ from torch import Tensor, nn
 from .config import ModelConfig
 from .dpt import DPT, DisparityHead
 from .layers import LN_EPS, DecoderAttention, DecoderBlock, EncoderBlock, RoPE2D
-from .losses import bounded_log_scale
+from .losses import uncertainty_from_confidence
 
 
 @dataclass
@@ -34,7 +34,7 @@ class StereoOutput:
     @property
     def uncertainty(self) -> Tensor:
         """Laplacian scale s = exp(c') in px, (B, H, W)."""
-        return bounded_log_scale(self.confidence).exp()
+        return uncertainty_from_confidence(self.confidence)
 
 
 class PatchEmbed(nn.Module):
