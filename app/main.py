@@ -9,6 +9,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 
 from app.catalog import DEFAULT_ID, resolve
 from app.errors import ServiceError, install_error_handlers
@@ -59,7 +60,9 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
-    app = FastAPI(title="UniTT-Stereo", version="1.0", description=DESCRIPTION, lifespan=lifespan)
+    # FastAPI whose /docs and /redoc take Swagger UI and ReDoc from the package, not a CDN
+    app = FastAPIOffline(title="UniTT-Stereo", version="1.0", description=DESCRIPTION,
+                         lifespan=lifespan)
     metrics = Metrics()
     store = JobStore(settings.jobs_dir / "jobs.db")
     metrics.track_jobs(store.counts, JOB_STATES)

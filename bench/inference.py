@@ -72,6 +72,11 @@ class TileResult:
     fp32: Timing
     bf16: Timing
     bf16_cold: Timing
+    peak: dict[str, float]  # matmul GFLOP/s right before and after the timings, the better
+
+    def share(self, precision: str, peak: float | None = None) -> float:
+        """Achieved GFLOP/s over the matmul peak (the adjacent one unless `peak` is given)."""
+        return self.gflop / getattr(self, precision).best / (peak or self.peak[precision])
 
 
 @dataclass
@@ -141,24 +146,32 @@ def tile_gflop(model: torch.nn.Module, size: tuple[int, int]) -> float:
 
 
 def time_tile(model: torch.nn.Module, size: tuple[int, int], repeats: int) -> TileResult:
+    """Batch-1 tile timings, each bracketed by peak GEMMs (the machine may be shared, so the
+    share of the peak compares with the peak of the same minutes)."""
     left, right = torch.randn(1, 3, *size), torch.randn(1, 3, *size)
 
     def forward() -> None:
         model(left, right)
 
+    peak = {}
     with torch.no_grad():
         forward()  # warm-up: oneDNN primitives, RoPE tables
+        before = matmul_peak(torch.float32, repeats)[0]
         fp32 = timed(forward, repeats)
+        peak["fp32"] = max(before, matmul_peak(torch.float32, repeats)[0])
         with torch.autocast("cpu", dtype=torch.bfloat16):
             forward()  # warm-up, and the weights' bf16 copies for this region
+            before = matmul_peak(torch.bfloat16, repeats)[0]
             bf16 = timed(forward, repeats)
+            peak["bf16"] = max(before, matmul_peak(torch.bfloat16, repeats)[0])
 
         def cold() -> None:
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 forward()
 
         bf16_cold = timed(cold, repeats)
-    return TileResult(model.config.name, size, tile_gflop(model, size), fp32, bf16, bf16_cold)
+    return TileResult(model.config.name, size, tile_gflop(model, size), fp32, bf16, bf16_cold,
+                      peak)
 
 
 # ------------------------------------------------------------------ per pair
@@ -207,17 +220,19 @@ def _size(s: tuple[int, int]) -> str:
     return f"{s[0]}x{s[1]}"
 
 
-def print_tiles(tiles: list[TileResult], peak32: float, peak16: float) -> None:
-    print("\nPer tile (batch 1; s = min (median) of the repeats; % = achieved GFLOP/s over "
-          "the matmul peak)")
+def print_tiles(tiles: list[TileResult]) -> None:
+    print("\nPer tile (batch 1; s = min (median) of the repeats; %peak = achieved GFLOP/s over "
+          "the matmul peak measured right before and after, shown in the last column)")
     head = (f"{'preset':15s} {'tile HxW':>9s} {'GFLOP':>7s} | {'fp32 s':>15s} {'GFLOP/s':>7s} "
-            f"{'%peak':>6s} | {'bf16 s':>15s} {'GFLOP/s':>7s} {'%peak':>6s} | {'bf16 cold s':>15s}")
+            f"{'%peak':>6s} | {'bf16 s':>15s} {'GFLOP/s':>7s} {'%peak':>6s} | "
+            f"{'bf16 cold s':>15s} | {'peak fp32/bf16':>14s}")
     print(head + "\n" + "-" * len(head))
     for t in tiles:
-        r32, r16 = t.gflop / t.fp32.best, t.gflop / t.bf16.best
+        peaks = f"{t.peak['fp32']:.0f} / {t.peak['bf16']:.0f}"
         print(f"{t.preset:15s} {_size(t.size):>9s} {t.gflop:7.1f} | {str(t.fp32):>15s} "
-              f"{r32:7.0f} {100 * r32 / peak32:5.1f}% | {str(t.bf16):>15s} {r16:7.0f} "
-              f"{100 * r16 / peak16:5.1f}% | {str(t.bf16_cold):>15s}")
+              f"{t.gflop / t.fp32.best:7.0f} {100 * t.share('fp32'):5.1f}% | {str(t.bf16):>15s} "
+              f"{t.gflop / t.bf16.best:7.0f} {100 * t.share('bf16'):5.1f}% | "
+              f"{str(t.bf16_cold):>15s} | {peaks:>14s}")
 
 
 def print_pairs(pairs: list[PairResult]) -> None:
@@ -236,7 +251,7 @@ def print_pairs(pairs: list[PairResult]) -> None:
               f"{p.mean_disparity_px:11.3f} | {peaks:>18s}")
 
 
-def verdicts(tiles: list[TileResult], pairs: list[PairResult], peak32: float, peak16: float,
+def verdicts(tiles: list[TileResult], pairs: list[PairResult], best_peak: dict[str, float],
              trained: tuple[str, ...] = ()) -> list[str]:
     """One line per target; `trained` names the presets that run real (not random) weights."""
     def line(ok: bool, text: str) -> str:
@@ -247,16 +262,20 @@ def verdicts(tiles: list[TileResult], pairs: list[PairResult], peak32: float, pe
     if base is None:
         out.append("[not measured] base targets: run with --presets including base")
     else:
-        f32, f16 = base.gflop / base.fp32.best / peak32, base.gflop / base.bf16.best / peak16
-        out.append(line(f32 >= TARGETS["fp32_peak"],
-                        f"base fp32 >= {TARGETS['fp32_peak']:.0%} of the fp32 matmul peak: "
-                        f"{f32:.1%} ({base.gflop / base.fp32.best:.0f} of {peak32:.0f} GFLOP/s, "
-                        f"{base.fp32.best:.2f} s/tile; CroCo {CROCO_REFERENCE['tile_fp32']} s)"))
-        out.append(line(f16 >= TARGETS["bf16_peak"],
-                        f"base bf16 >= {TARGETS['bf16_peak']:.0%} of the bf16 matmul peak: "
-                        f"{f16:.1%} ({base.gflop / base.bf16.best:.0f} of {peak16:.0f} GFLOP/s, "
-                        f"{base.bf16.best:.2f} s/tile, {base.bf16_cold.best:.2f} s cold; "
-                        f"CroCo {CROCO_REFERENCE['tile_bf16']} s)"))
+        for precision in ("fp32", "bf16"):
+            # The verdict divides by the best peak of the whole run (the conservative
+            # denominator on a shared host); the peak of the same minutes is shown beside it.
+            timing, target, best = getattr(base, precision), TARGETS[f"{precision}_peak"], \
+                best_peak[precision]
+            share, adjacent = base.share(precision, best), base.share(precision)
+            cold = f", {base.bf16_cold.best:.2f} s cold" if precision == "bf16" else ""
+            out.append(line(share >= target,
+                            f"base {precision} >= {target:.0%} of the {precision} matmul peak: "
+                            f"{share:.1%} ({base.gflop / timing.best:.0f} of the run's best "
+                            f"{best:.0f} GFLOP/s; {adjacent:.1%} of the "
+                            f"{base.peak[precision]:.0f} measured beside it; "
+                            f"{timing.best:.2f} s/tile{cold}; "
+                            f"CroCo {CROCO_REFERENCE['tile_' + precision]} s)"))
     for p in pairs:
         if (p.preset != "base" and p.preset not in trained) or p.tile != PRESETS[p.preset].crop:
             continue
@@ -302,7 +321,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 class PresetResult:
     tiles: list[TileResult]
     pairs: list[PairResult]
-    peaks: dict[str, float]  # GFLOP/s measured just before this preset, fp32 and bf16
 
 
 def measure_preset(name: str, args: argparse.Namespace) -> PresetResult:
@@ -316,8 +334,6 @@ def measure_preset(name: str, args: argparse.Namespace) -> PresetResult:
         if loaded.config.name == name:
             model = loaded
     predictor = Predictor(model, device="cpu")  # the Predictor's layout (channels-last)
-    peaks = {"fp32": matmul_peak(torch.float32, args.repeats)[0],
-             "bf16": matmul_peak(torch.bfloat16, args.repeats)[0]}
     sizes = [BASE_TILE] if model.config.crop == BASE_TILE else [model.config.crop, BASE_TILE]
     tiles, pairs = [], []
     for size in sizes:
@@ -329,7 +345,7 @@ def measure_preset(name: str, args: argparse.Namespace) -> PresetResult:
             pairs.append(time_pair(predictor.model, pair[:2], args.repeats, args.batch_size,
                                    tile))
             print(f"  {name} pair ({_size(tile)} tiles) done", file=sys.stderr, flush=True)
-    return PresetResult(tiles, pairs, peaks)
+    return PresetResult(tiles, pairs)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -355,25 +371,21 @@ def main(argv: list[str] | None = None) -> None:
               "`large` takes several minutes)")
 
     tiles, pairs = [], []
-    peaks32, peaks16 = [peak32], [peak16]
     for name in names:  # a fresh process per preset, one after the other
         with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
             result = pool.submit(measure_preset, name, args).result()
         tiles += result.tiles
         pairs += result.pairs
-        peaks32.append(result.peaks["fp32"])
-        peaks16.append(result.peaks["bf16"])
-    # The best peak seen anywhere in the run: the conservative denominator.
-    peak32, peak16 = max(peaks32), max(peaks16)
-    print(f"matmul peak used: fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s (best of "
-          f"{len(peaks32)} measurements: {', '.join(f'{p:.0f}' for p in peaks32)} / "
-          f"{', '.join(f'{p:.0f}' for p in peaks16)})")
+    best_peak = {"fp32": max([peak32] + [t.peak["fp32"] for t in tiles]),
+                 "bf16": max([peak16] + [t.peak["bf16"] for t in tiles])}
+    print(f"best matmul peak of the run: fp32 {best_peak['fp32']:.0f} GFLOP/s, bf16 "
+          f"{best_peak['bf16']:.0f} GFLOP/s")
 
-    print_tiles(tiles, peak32, peak16)
+    print_tiles(tiles)
     if pairs:
         print_pairs(pairs)
     print()
-    for text in verdicts(tiles, pairs, peak32, peak16, trained):
+    for text in verdicts(tiles, pairs, best_peak, trained):
         print(text)
 
 

@@ -80,8 +80,8 @@ class Predictor:
 
     On CPU the constructor stores the model's conv weights channels-last (a layout change
     only; values, names and shapes stay): oneDNN then runs the DPT head and the patch
-    embedding without reordering every activation, 1.2x (fp32) to 2.5x (bf16) faster
-    there. It sets no global torch flags.
+    embedding without reordering every activation, about 2x faster there in bf16 and up to
+    1.2x in fp32 (the ViT-B head on a 352x704 tile). It sets no global torch flags.
     """
 
     def __init__(self, model: UniTT, device: str | torch.device = "auto",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 from apphelpers import AUTH, files, make_settings, wait_ready
 from fastapi.testclient import TestClient
 
@@ -91,3 +93,16 @@ def test_openapi_documents_the_routes(api):
     body = paths["/disparity"]["post"]["requestBody"]["content"]
     assert {"multipart/form-data", "application/json"} <= set(body)
     assert api.get("/docs").status_code == 200
+
+
+def test_docs_page_uses_local_swagger_assets(api):
+    page = api.get("/docs")
+    assert page.status_code == 200
+    sources = re.findall(r'(?:src|href)="([^"]+)"', page.text)
+    assert sources and all(s.startswith("/static-offline-docs/") for s in sources), sources
+    for source in sources:
+        asset = api.get(source)
+        assert asset.status_code == 200 and len(asset.content) > 100, source
+    assert "url: '/openapi.json'" in page.text
+    redoc = api.get("/redoc")
+    assert redoc.status_code == 200 and "cdn." not in redoc.text

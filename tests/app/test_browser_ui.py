@@ -104,3 +104,20 @@ def test_training_tab_starts_a_job_and_shows_progress(server):
         page.screenshot(path=str(SCREENSHOT_DIR / "unitt-ui-training.png"), full_page=True)
         browser.close()
     assert "step 8 of 8" in text and "job:" in text, text
+
+
+def test_api_docs_render_offline(server):
+    """/docs draws every operation with no request leaving the server (no CDN)."""
+    playwright = _playwright()
+    outside: list[str] = []
+    with playwright.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        page = browser.new_page()
+        page.on("request", lambda req: None if req.url.startswith(server)
+                or not req.url.startswith("http") else outside.append(req.url))
+        page.goto(f"{server}/docs", wait_until="load")
+        page.locator(".opblock-summary-path", has_text="/disparity").first.wait_for(timeout=30_000)
+        count = page.locator(".opblock").count()
+        browser.close()
+    assert not outside, outside
+    assert count >= 8, count
