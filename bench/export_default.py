@@ -2,9 +2,16 @@
 
 Checks that fp16 storage keeps the accuracy (EPE on held-out synthetic scenes within
 0.01 px of fp32) and falls back to fp32 otherwise; writes model/weights/default.safetensors
-atomically and model/weights/default.json (training summary for the model card).
+atomically, model/weights/default.json (training summary for the model card) and
+default_log_summary.jsonl (every 50th step and every validation of the log).
+
+A run that continued the shipped default (`--init model/weights/default.safetensors`) is
+exported with `--continues model/weights/default.json`: the summary then lists both stages
+and counts steps, pairs and time over all of them, and the log summary keeps the earlier
+stages' lines.
 
     python bench/export_default.py runs/default [--scenes 8]
+    python bench/export_default.py runs/default2 --continues model/weights/default.json
 """
 
 from __future__ import annotations
@@ -48,13 +55,69 @@ def summarise_log(run: Path) -> dict:
     }
 
 
+LOG_SUMMARY = DEFAULT_CHECKPOINT.with_name("default_log_summary.jsonl")
+LOG_EVERY = 50
+STAGE_KEYS = (
+    "steps",
+    "pairs_seen",
+    "train_seconds",
+    "final_loss_mean_last_100",
+    "validation",
+    "gate_share_last_500",
+    "config",
+    "wall_clock",
+    "gate_threshold_history",
+)
+
+
+def log_summary_lines(run: Path, stage: int) -> list[str]:
+    """Every LOG_EVERY-th record and every validation, numbers rounded, tagged by stage."""
+    lines = []
+    for line in (run / "log.jsonl").read_text().splitlines():
+        record = json.loads(line)
+        if record["step"] % LOG_EVERY and "val" not in record:
+            continue
+        rounded = {k: round(v, 4) if isinstance(v, float) else v for k, v in record.items()}
+        lines.append(json.dumps({"stage": stage, **rounded}))
+    return lines
+
+
+def chain_stages(previous: dict, current: dict) -> dict:
+    """The summary of a run that continued `previous`: its stages, then totals over them."""
+    stages = previous.get("stages") or [{k: previous[k] for k in STAGE_KEYS if k in previous}]
+    stages = [*stages, current]
+    return {
+        "stages": stages,
+        "steps": sum(s["steps"] for s in stages),
+        "pairs_seen": sum(s["pairs_seen"] for s in stages),
+        "train_seconds": sum(s["train_seconds"] for s in stages),
+        "validation": current["validation"],
+        "config": current["config"],
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
     parser.add_argument("--scenes", type=int, default=8)
+    parser.add_argument(
+        "--continues",
+        type=Path,
+        default=None,
+        help="default.json of the model this run started from (--init)",
+    )
     args = parser.parse_args()
     model = load_model(args.run / "checkpoint.pt")
     summary = summarise_log(args.run)
+    log_lines = log_summary_lines(args.run, stage=1)
+    if args.continues is not None:
+        previous = json.loads(args.continues.read_text())
+        earlier = [json.loads(x) for x in LOG_SUMMARY.read_text().splitlines()]
+        stage = len(previous.get("stages", [None])) + 1
+        log_lines = [
+            json.dumps({"stage": 1, **r}) if "stage" not in r else json.dumps(r) for r in earlier
+        ] + log_summary_lines(args.run, stage=stage)
+        summary = chain_stages(previous, summary)
     epe32 = held_out_epe(model, args.scenes)
     with tempfile.TemporaryDirectory() as tmp:
         half = save_checkpoint(
@@ -72,18 +135,21 @@ def main() -> None:
         stored_dtype=str(dtype).removeprefix("torch."),
         machine=f"{platform.machine()} {torch.get_num_threads()} threads, CPU only",
     )
+    recipe = "`unitt train --config model/recipes/default.json`"
+    if "stages" in summary:
+        recipe += f" then {len(summary['stages']) - 1} continued stage(s)"
     save_checkpoint(
         model,
         DEFAULT_CHECKPOINT,
         dtype=dtype,
         licence=PROJECT_LICENCE,
-        provenance=f"embedded default: `unitt train --config model/recipes/"
-        f"default.json`, {summary['steps']} steps, "
+        provenance=f"embedded default: {recipe}, {summary['steps']} steps, "
         f"{summary['pairs_seen']} synthetic pairs",
         training=json.dumps({k: v for k, v in summary.items() if k != "config"}),
     )
     summary["sha256"] = file_sha256(DEFAULT_CHECKPOINT)
     DEFAULT_CHECKPOINT.with_suffix(".json").write_text(json.dumps(summary, indent=2))
+    LOG_SUMMARY.write_text("\n".join(log_lines) + "\n")
     print(
         f"held-out EPE fp32 weights {epe32:.3f}, fp16 weights {epe16:.3f} -> stored "
         f"{summary['stored_dtype']}; {DEFAULT_CHECKPOINT} "

@@ -1,0 +1,53 @@
+"""bench/export_default.py: the summary of a continued run counts every stage."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _export_module():
+    spec = importlib.util.spec_from_file_location(
+        "export_default", REPO / "bench" / "export_default.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(tmp_path: Path, steps: int, batch: int) -> Path:
+    run = tmp_path / f"run{steps}"
+    run.mkdir()
+    records = [
+        {"step": s, "loss": 1.0 / s, "gate": 0.0, "pairs_per_s": 4.0} for s in range(1, steps + 1)
+    ]
+    records[-1]["val"] = {"epe": 2.5, "bad1": 50.0, "bad2": 30.0, "bad3": 20.0}
+    (run / "log.jsonl").write_text("\n".join(json.dumps(r) for r in records))
+    (run / "config.json").write_text(json.dumps({"batch_size": batch, "steps": steps}))
+    return run
+
+
+def test_a_continued_run_sums_steps_pairs_and_time_over_its_stages(tmp_path):
+    export = _export_module()
+    first = export.summarise_log(_run(tmp_path, 100, batch=8))
+    first["wall_clock"] = "an hour"
+    second = export.summarise_log(_run(tmp_path, 60, batch=4))
+    chained = export.chain_stages(first, second)
+    assert [s["steps"] for s in chained["stages"]] == [100, 60]
+    assert chained["stages"][0]["wall_clock"] == "an hour"
+    assert chained["steps"] == 160
+    assert chained["pairs_seen"] == 100 * 8 + 60 * 4
+    assert chained["train_seconds"] == first["train_seconds"] + second["train_seconds"] == 200 + 60
+    assert chained["validation"] == second["validation"]
+    third = export.chain_stages(chained, second)  # a third stage appends, never nests
+    assert [s["steps"] for s in third["stages"]] == [100, 60, 60] and third["steps"] == 220
+
+
+def test_the_log_summary_keeps_every_50th_step_and_every_validation(tmp_path):
+    export = _export_module()
+    lines = [json.loads(x) for x in export.log_summary_lines(_run(tmp_path, 120, 8), stage=2)]
+    assert [r["step"] for r in lines] == [50, 100, 120]
+    assert all(r["stage"] == 2 for r in lines) and "val" in lines[-1]
