@@ -10,6 +10,7 @@ range 2, holes filled from the nearest valid neighbours on the row) on:
 Then the seconds per 741x500 pair on this CPU and the model's size on disk.
 
     python bench/default_model.py [--checkpoint PATH] [--scenes 16] [--precision fp32]
+                                  [--tile-size H W]
 """
 
 from __future__ import annotations
@@ -57,14 +58,16 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=16)
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
     parser.add_argument("--tile-overlap", type=float, default=0.7)
+    parser.add_argument("--tile-size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                        help="inference tile (default: the model's training crop)")
     args = parser.parse_args()
 
     model = load_model(args.checkpoint)
     predictor = Predictor(model, device="cpu", precision=args.precision,
-                          tile_overlap=args.tile_overlap)
+                          tile_overlap=args.tile_overlap, tile_size=args.tile_size)
     meta = model.metadata
     print(f"model: preset {meta['preset']}, {meta['params'] / 1e6:.2f}M params, "
-          f"{meta.get('provenance', '')}")
+          f"{meta.get('provenance', '')}; tiles {predictor.tile_size}")
     verdicts = []
     sets = [("held-out synthetic scenes", synthetic_pairs(args.scenes, 384, 768, start=10_000)),
             ("real photographs, known smooth disparity", warped_photo_pairs()),
@@ -80,7 +83,7 @@ def main() -> None:
     right = cv2.resize(pair[0].right, (741, 500))
     for precision in ("fp32", "bf16"):
         timer = Predictor(model, device="cpu", precision=precision,
-                          tile_overlap=args.tile_overlap)
+                          tile_overlap=args.tile_overlap, tile_size=args.tile_size)
         timer.predict(left, right)  # warm-up
         times = []
         for _ in range(3):
