@@ -109,15 +109,16 @@ def main() -> None:
     args = parser.parse_args()
     model = load_model(args.run / "checkpoint.pt")
     summary = summarise_log(args.run)
-    log_lines = log_summary_lines(args.run, stage=1)
+    earlier, stage = [], 1
     if args.continues is not None:
         previous = json.loads(args.continues.read_text())
-        earlier = [json.loads(x) for x in LOG_SUMMARY.read_text().splitlines()]
         stage = len(previous.get("stages", [None])) + 1
-        log_lines = [
-            json.dumps({"stage": 1, **r}) if "stage" not in r else json.dumps(r) for r in earlier
-        ] + log_summary_lines(args.run, stage=stage)
+        # lines without a stage come from the first run, logged before stages existed
+        earlier = [
+            json.dumps({"stage": 1, **json.loads(x)}) for x in LOG_SUMMARY.read_text().splitlines()
+        ]
         summary = chain_stages(previous, summary)
+    log_lines = earlier + log_summary_lines(args.run, stage=stage)
     epe32 = held_out_epe(model, args.scenes)
     with tempfile.TemporaryDirectory() as tmp:
         half = save_checkpoint(
