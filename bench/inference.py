@@ -2,10 +2,11 @@
 
 For each preset: GFLOP per 352x704 tile (torch.utils.flop_counter, CPU flash attention
 included), seconds per tile in fp32 and bf16, the share of this machine's matmul peak
-(square 4096 GEMMs, measured in the same run), seconds per 741x500 pair (Middlebury
-"Motorcycle" from scikit-image where installed) through the Predictor (overlap 0.7, tiles
-of the preset's crop, plus 352x704 tiles for the small presets), the bf16-fp32 disparity
-difference and the peak resident memory. Ends with one verdict line per target.
+(the better of square 2048 and 4096 GEMMs, measured in the same run), seconds per 741x500
+pair (Middlebury "Motorcycle" from scikit-image where installed) through the Predictor
+(overlap 0.7, tiles of the preset's crop, plus 352x704 tiles for the small presets), the
+bf16-fp32 disparity difference and the peak resident memory. Ends with one verdict line
+per target.
 
     python bench/inference.py                       # every preset except `large`
     python bench/inference.py --presets base --repeats 5 --threads 2
@@ -43,7 +44,9 @@ from model.tiling import tile_windows  # noqa: E402
 BASE_TILE = (352, 704)
 PAIR_SIZE = (500, 741)  # (H, W) of the reference pair
 PAIR_OVERLAP = 0.7
-PEAK_SIZE = 4096
+# Square GEMM sizes of the peak. On this CPU bf16 runs ~35% faster at 2048 than at 4096
+# (the 4096 operands leave the caches), so the peak is the better of the two.
+PEAK_SIZES = (2048, 4096)
 # The same ViT-B/Base tile and pair in the original CroCo code, on this machine (the issue).
 CROCO_REFERENCE = {"tile_fp32": 5.0, "tile_bf16": 1.8, "pair_fp32": 31.0, "gflop": 871}
 TARGETS = {"fp32_peak": 0.70, "bf16_peak": 0.45, "bf16_px": 0.05, "small_pair_s": 1.0}
@@ -102,12 +105,17 @@ def timed(fn: Callable[[], object], repeats: int) -> Timing:
 
 
 # ------------------------------------------------------------------ machine peak
-def matmul_peak(dtype: torch.dtype, repeats: int, n: int = PEAK_SIZE) -> tuple[float, Timing]:
-    """Best GFLOP/s of an n x n by n x n matmul (one warm-up first)."""
-    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
-    a @ b
-    timing = timed(lambda: a @ b, max(repeats, 3))
-    return 2 * n**3 / timing.best / 1e9, timing
+def matmul_peak(dtype: torch.dtype, repeats: int, sizes: tuple[int, ...] = PEAK_SIZES
+                ) -> tuple[float, Timing]:
+    """Best GFLOP/s of n x n by n x n matmuls over `sizes` (one warm-up each), with the
+    timings of the size that gave it."""
+    best: tuple[float, Timing] = (0.0, Timing([]))
+    for n in sizes:
+        a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+        a @ b
+        timing = timed(lambda a=a, b=b: a @ b, max(repeats, 3) * (4096 // n) ** 2)
+        best = max(best, (2 * n**3 / timing.best / 1e9, timing), key=lambda r: r[0])
+    return best
 
 
 # ------------------------------------------------------------------ resident memory
@@ -362,7 +370,7 @@ def main(argv: list[str] | None = None) -> None:
           f"{torch.backends.cpu.get_cpu_capability()}, repeats {args.repeats}")
     peak32, t32 = matmul_peak(torch.float32, args.repeats)
     peak16, t16 = matmul_peak(torch.bfloat16, args.repeats)
-    print(f"matmul peak at start ({PEAK_SIZE}^2, best of {len(t32.runs)}): fp32 {peak32:.0f} "
+    print(f"matmul peak at start (best of {PEAK_SIZES} squares): fp32 {peak32:.0f} "
           f"GFLOP/s, bf16 {peak16:.0f} GFLOP/s (s per GEMM, min (median): fp32 {t32}, bf16 {t16})")
     print(f"pair: {reference_pair()[2]}")
     skipped = [p for p in PRESETS if p not in names]

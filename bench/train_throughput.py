@@ -22,16 +22,19 @@ from model.masking import MaskingConfig, variable_ratio_mask
 from model.train import normalise, param_groups
 
 
-def matmul_peak(dtype: torch.dtype, n: int = 4096, repeats: int = 5) -> float:
-    """Best GFLOP/s of an n x n x n matmul in `dtype`."""
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    a @ b
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
+def matmul_peak(dtype: torch.dtype, sizes: tuple[int, ...] = (2048, 4096), repeats: int = 5
+                ) -> float:
+    """Best GFLOP/s of n x n x n matmuls in `dtype` over `sizes` (bf16 is faster at 2048
+    than at 4096 on this CPU, so a single 4096 GEMM understates the peak)."""
+    best = 0.0
+    for n in sizes:
+        a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
         a @ b
-        best = min(best, time.perf_counter() - t)
-    return 2 * n**3 / best / 1e9
+        for _ in range(repeats * (4096 // n) ** 2):
+            t = time.perf_counter()
+            a @ b
+            best = max(best, 2 * n**3 / (time.perf_counter() - t) / 1e9)
+    return best
 
 
 def step_fn(model, optimizer, batch, mask, precision):

@@ -101,6 +101,10 @@ def _skimage_data() -> Path | None:
     return Path(spec.origin).parent / "data"
 
 
+# scikit-image photographs warped for evaluation (never textures: see data/textures.py)
+EVAL_PHOTOS = ("astronaut.png", "coffee.png", "chelsea.png", "rocket.jpg")
+
+
 def photographs() -> dict[str, np.ndarray]:
     """Real photographs shipped by installed packages (scikit-image, matplotlib)."""
     from .io import read_image
@@ -108,7 +112,7 @@ def photographs() -> dict[str, np.ndarray]:
     found: dict[str, np.ndarray] = {}
     data = _skimage_data()
     if data is not None:
-        for stem in ("astronaut.png", "coffee.png", "chelsea.png", "rocket.jpg"):
+        for stem in EVAL_PHOTOS:
             if (data / stem).exists():
                 found[stem.split(".")[0]] = read_image(data / stem)
     spec = importlib.util.find_spec("matplotlib")
