@@ -71,7 +71,7 @@ def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
                          crops_per_image: int = 4, seed: int = 0) -> list[Path]:
     """Write `crops_per_image` JPEG crops of each source image into `out`, plus
     LICENSES.txt. Each file is written to a temporary name and renamed, so an interrupted
-    run leaves no half-written image. Returns the image paths written."""
+    run leaves no half-written file. Returns the image paths written."""
     from PIL import Image
 
     if crops_per_image < 1:
@@ -90,21 +90,21 @@ def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
             image = np.asarray(opened.convert("RGB"))
         for i, crop in enumerate(_crops(image, crops_per_image, rng)):
             path = folder / f"{Path(name).stem}-{i}.jpg"
-            _atomic_jpeg(crop, path)
+            _atomic(path, lambda tmp, crop=crop: Image.fromarray(crop).save(
+                tmp, format="JPEG", quality=92))
             written.append(path)
         lines.append(f"- {name}: {licence}")
-    (folder / "LICENSES.txt").write_text("\n".join(lines) + "\n")
+    _atomic(folder / "LICENSES.txt", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
     return written
 
 
-def _atomic_jpeg(array: np.ndarray, path: Path) -> None:
-    from PIL import Image
-
-    fd, tmp = tempfile.mkstemp(suffix=".jpg", dir=path.parent)
+def _atomic(path: Path, write) -> None:
+    """Call write(tmp_path) on a temporary file beside `path`, then rename it to `path`."""
+    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
     os.close(fd)
     os.chmod(tmp, 0o644)
     try:
-        Image.fromarray(array).save(tmp, format="JPEG", quality=92)
+        write(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
