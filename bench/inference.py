@@ -113,7 +113,7 @@ def matmul_peak(dtype: torch.dtype, repeats: int, sizes: tuple[int, ...] = PEAK_
     for n in sizes:
         a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
         a @ b
-        timing = timed(lambda a=a, b=b: a @ b, max(repeats, 3) * (4096 // n) ** 2)
+        timing = timed(lambda a=a, b=b: a @ b, max(repeats, 3) * (max(sizes) // n) ** 2)
         best = max(best, (2 * n**3 / timing.best / 1e9, timing), key=lambda r: r[0])
     return best
 

@@ -13,6 +13,7 @@ import argparse
 import time
 
 import torch
+from inference import matmul_peak  # the same peak as bench/inference.py (bench/ is on sys.path)
 from torch.utils.flop_counter import FlopCounterMode
 
 from model import build_model
@@ -20,21 +21,6 @@ from model.data.synthetic import SyntheticConfig, SyntheticStereo
 from model.losses import LossConfig, unitt_loss
 from model.masking import MaskingConfig, variable_ratio_mask
 from model.train import normalise, param_groups
-
-
-def matmul_peak(dtype: torch.dtype, sizes: tuple[int, ...] = (2048, 4096), repeats: int = 5
-                ) -> float:
-    """Best GFLOP/s of n x n x n matmuls in `dtype` over `sizes` (bf16 is faster at 2048
-    than at 4096 on this CPU, so a single 4096 GEMM understates the peak)."""
-    best = 0.0
-    for n in sizes:
-        a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-        a @ b
-        for _ in range(repeats * (4096 // n) ** 2):
-            t = time.perf_counter()
-            a @ b
-            best = max(best, 2 * n**3 / (time.perf_counter() - t) / 1e9)
-    return best
 
 
 def step_fn(model, optimizer, batch, mask, precision):
@@ -73,7 +59,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--steps", type=int, default=6)
     args = parser.parse_args()
-    peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    peaks = {p: matmul_peak(dtype, repeats=5)[0]
+             for p, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
     print(f"threads {torch.get_num_threads()}; matmul peak fp32 {peaks['fp32']:.0f} GFLOP/s, "
           f"bf16 {peaks['bf16']:.0f} GFLOP/s")
     print(f"{'preset':8} {'crop':>9} {'GFLOP/step':>11} {'precision':>9} {'pairs/s':>8} "

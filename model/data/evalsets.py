@@ -94,7 +94,8 @@ def photo_pair(name: str, photo: np.ndarray, seed: int, width: int = 741,
     return EvalPair(name, left, right, np.where(valid, field, np.inf).astype(np.float32))
 
 
-def _skimage_data() -> Path | None:
+def skimage_data_dir() -> Path | None:
+    """scikit-image's data folder, None where scikit-image is not installed."""
     spec = importlib.util.find_spec("skimage")
     if spec is None or spec.origin is None:
         return None
@@ -110,7 +111,7 @@ def photographs() -> dict[str, np.ndarray]:
     from .io import read_image
 
     found: dict[str, np.ndarray] = {}
-    data = _skimage_data()
+    data = skimage_data_dir()
     if data is not None:
         for stem in EVAL_PHOTOS:
             if (data / stem).exists():
@@ -130,7 +131,7 @@ def warped_photo_pairs(seed: int = 0) -> list[EvalPair]:
 
 def real_pairs_with_gt() -> list[EvalPair]:
     """Real stereo pairs with GT found offline (evaluation only)."""
-    data = _skimage_data()
+    data = skimage_data_dir()
     if data is None or not (data / "motorcycle_left.png").exists():
         return []
     from .io import read_image

@@ -41,7 +41,7 @@ from torch import Tensor
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 _BANK_SIZE = 512  # texels per side of the periodic noise bank
 _BAND_WAVELENGTHS = (64.0, 20.0, 7.0, 3.2)  # texels; the four fBm octaves
-_TILE = (256, 384)  # (height, width) of each texture_dir image in the atlas
+TEXTURE_TILE = (256, 384)  # (height, width) of each texture_dir image in the atlas
 _BIG = 1.0e4  # penalty that removes a surface from the max where it does not cover
 _SLOPE_MAX = 0.45  # bound on |dd/dx| over a surface (keeps the right-view solve unique)
 
@@ -337,7 +337,7 @@ def _texture(r: _Draw, f: _Frame, style: str, slope: float, where: tuple[float, 
         for i in range(4):  # mostly the photograph, slightly modulated
             t[f"w{i}"] *= 0.3
         t.update(img_w=weight, img_scale=0.5 * 2.6 ** zoom / scale / k, img_gain=0.7 + 0.55 * gain,
-                 img_row=float(min(int(pick * images), images - 1) * (_TILE[0] + 1)))
+                 img_row=float(min(int(pick * images), images - 1) * (TEXTURE_TILE[0] + 1)))
     return [t[name] for name in _ROWS]
 
 
@@ -529,7 +529,7 @@ def _load_atlas(folder: str | None, limit: int) -> tuple[Tensor | None, int]:
         return None, 0
     from PIL import Image
 
-    th, tw = _TILE
+    th, tw = TEXTURE_TILE
     tiles: list[Tensor] = []
     for path in sorted(Path(folder).iterdir()):
         if len(tiles) >= 2 * limit:
@@ -743,7 +743,7 @@ class SyntheticStereo:
         rgb = torch.addcmul(p[15:18], patch, p[18:21]).mul_(s.exp())
         if flags[2] and self._atlas is not None:
             weight, scale, row, gain = rows(_IMAGE)
-            th, tw = _TILE
+            th, tw = TEXTURE_TILE
             iu = _reflect(u * scale, tw - 1)
             iv = _reflect(v * scale, th - 1) + row
             height = self._atlas.shape[2]

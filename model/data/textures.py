@@ -15,12 +15,14 @@ are never used here (`tests/data/test_textures.py` checks it).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from .evalsets import skimage_data_dir
+from .synthetic import TEXTURE_TILE as TILE  # crops are the atlas tile: no resampling there
 
 # scikit-image file -> licence, as its data module documents each one.
 TEXTURE_SOURCES: dict[str, str] = {
@@ -35,15 +37,6 @@ TEXTURE_SOURCES: dict[str, str] = {
     "text.png": "public domain",
     "ihc.png": "no known copyright restrictions",
 }
-TILE = (256, 384)  # (height, width): the generator's atlas tile (synthetic._TILE)
-
-
-def skimage_data_dir() -> Path:
-    spec = importlib.util.find_spec("skimage")
-    if spec is None or spec.origin is None:
-        raise ValueError("the texture sources ship with scikit-image: "
-                         "pip install -e '.[bench]' (or give source_dir)")
-    return Path(spec.origin).parent / "data"
 
 
 def _crops(image: np.ndarray, count: int, rng: np.random.Generator) -> list[np.ndarray]:
@@ -77,6 +70,9 @@ def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
     if crops_per_image < 1:
         raise ValueError(f"crops_per_image must be >= 1, got {crops_per_image}")
     source = Path(source_dir) if source_dir is not None else skimage_data_dir()
+    if source is None:
+        raise ValueError("the texture sources ship with scikit-image: "
+                         "pip install -e '.[bench]' (or give source_dir)")
     missing = [name for name in TEXTURE_SOURCES if not (source / name).is_file()]
     if missing:
         raise ValueError(f"{source} lacks {', '.join(missing)}: point source_dir at "
