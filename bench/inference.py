@@ -13,10 +13,13 @@ per target.
     python bench/inference.py --presets all         # `large` too (several minutes)
 
 Times are the minimum over --repeats runs (median in brackets): the machine may be shared,
-and the minimum is the least disturbed run. A tile is one forward of a batch of one, as the
-Predictor runs it (no_grad, conv weights channels-last, bf16 autocast); "bf16 cold" is a
-tile in a fresh autocast region, so it includes casting the weights to bf16, which the
-Predictor does once per call. Networks are randomly initialised unless --checkpoint is given.
+and the minimum is the least disturbed run. Tiles run as the Predictor runs them (no_grad,
+conv weights channels-last, bf16 autocast), once one at a time (the latency of a lone tile)
+and once in the Predictor's batch of tiles (about 2k tokens per forward: 2 tiles of 352x704;
+s/tile = s per batch / tiles). The targets are judged on the Predictor's batch, the way a
+pair is processed. "bf16 cold" is a tile in a fresh autocast region, so it includes casting
+the weights to bf16, which the Predictor does once per call. Networks are randomly
+initialised unless --checkpoint is given.
 """
 
 from __future__ import annotations
@@ -71,7 +74,8 @@ class Timing:
 class TileResult:
     preset: str
     size: tuple[int, int]
-    gflop: float
+    batch: int  # tiles per forward; times are per tile
+    gflop: float  # per tile
     fp32: Timing
     bf16: Timing
     bf16_cold: Timing
@@ -153,10 +157,12 @@ def tile_gflop(model: torch.nn.Module, size: tuple[int, int]) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def time_tile(model: torch.nn.Module, size: tuple[int, int], repeats: int) -> TileResult:
-    """Batch-1 tile timings, each bracketed by peak GEMMs (the machine may be shared, so the
-    share of the peak compares with the peak of the same minutes)."""
-    left, right = torch.randn(1, 3, *size), torch.randn(1, 3, *size)
+def time_tile(model: torch.nn.Module, size: tuple[int, int], repeats: int,
+              batch: int = 1) -> TileResult:
+    """Per-tile timings of forwards of `batch` tiles, each bracketed by peak GEMMs (the
+    machine may be shared, so the share of the peak compares with the peak of the same
+    minutes)."""
+    left, right = torch.randn(batch, 3, *size), torch.randn(batch, 3, *size)
 
     def forward() -> None:
         model(left, right)
@@ -178,8 +184,8 @@ def time_tile(model: torch.nn.Module, size: tuple[int, int], repeats: int) -> Ti
                 forward()
 
         bf16_cold = timed(cold, repeats)
-    return TileResult(model.config.name, size, tile_gflop(model, size), fp32, bf16, bf16_cold,
-                      peak)
+    per_tile = [Timing([t / batch for t in timing.runs]) for timing in (fp32, bf16, bf16_cold)]
+    return TileResult(model.config.name, size, batch, tile_gflop(model, size), *per_tile, peak)
 
 
 # ------------------------------------------------------------------ per pair
@@ -229,15 +235,18 @@ def _size(s: tuple[int, int]) -> str:
 
 
 def print_tiles(tiles: list[TileResult]) -> None:
-    print("\nPer tile (batch 1; s = min (median) of the repeats; %peak = achieved GFLOP/s over "
-          "the matmul peak measured right before and after, shown in the last column)")
-    head = (f"{'preset':15s} {'tile HxW':>9s} {'GFLOP':>7s} | {'fp32 s':>15s} {'GFLOP/s':>7s} "
+    print("\nPer tile (batch = tiles per forward, 1 and the Predictor's; s = min (median) of "
+          "the repeats, per tile; %peak = achieved GFLOP/s over the matmul peak measured right "
+          "before and after, shown in the last column)")
+    head = (f"{'preset':15s} {'tile HxW':>9s} {'batch':>5s} {'GFLOP':>7s} | {'fp32 s':>15s} "
+            f"{'GFLOP/s':>7s} "
             f"{'%peak':>6s} | {'bf16 s':>15s} {'GFLOP/s':>7s} {'%peak':>6s} | "
             f"{'bf16 cold s':>15s} | {'peak fp32/bf16':>14s}")
     print(head + "\n" + "-" * len(head))
     for t in tiles:
         peaks = f"{t.peak['fp32']:.0f} / {t.peak['bf16']:.0f}"
-        print(f"{t.preset:15s} {_size(t.size):>9s} {t.gflop:7.1f} | {str(t.fp32):>15s} "
+        print(f"{t.preset:15s} {_size(t.size):>9s} {t.batch:5d} {t.gflop:7.1f} | "
+              f"{str(t.fp32):>15s} "
               f"{t.gflop / t.fp32.best:7.0f} {100 * t.share('fp32'):5.1f}% | {str(t.bf16):>15s} "
               f"{t.gflop / t.bf16.best:7.0f} {100 * t.share('bf16'):5.1f}% | "
               f"{str(t.bf16_cold):>15s} | {peaks:>14s}")
@@ -261,12 +270,16 @@ def print_pairs(pairs: list[PairResult]) -> None:
 
 def verdicts(tiles: list[TileResult], pairs: list[PairResult], best_peak: dict[str, float],
              trained: tuple[str, ...] = ()) -> list[str]:
-    """One line per target; `trained` names the presets that run real (not random) weights."""
+    """One line per target; `trained` names the presets that run real (not random) weights.
+
+    The peak targets are judged on the base tile in the Predictor's batch (the last row of
+    that tile); the lone tile's share is printed beside it."""
     def line(ok: bool, text: str) -> str:
         return f"[{'met' if ok else 'NOT met'}] {text}"
 
     out = []
-    base = next((t for t in tiles if t.preset == "base" and t.size == BASE_TILE), None)
+    rows = [t for t in tiles if t.preset == "base" and t.size == BASE_TILE]
+    base, lone = (rows[-1], rows[0]) if rows else (None, None)
     if base is None:
         out.append("[not measured] base targets: run with --presets including base")
     else:
@@ -282,7 +295,9 @@ def verdicts(tiles: list[TileResult], pairs: list[PairResult], best_peak: dict[s
                             f"{share:.1%} ({base.gflop / timing.best:.0f} of the run's best "
                             f"{best:.0f} GFLOP/s; {adjacent:.1%} of the "
                             f"{base.peak[precision]:.0f} measured beside it; "
-                            f"{timing.best:.2f} s/tile{cold}; "
+                            f"{timing.best:.2f} s/tile in batches of {base.batch}{cold}; "
+                            f"a lone tile {getattr(lone, precision).best:.2f} s = "
+                            f"{lone.share(precision, best):.1%}; "
                             f"CroCo {CROCO_REFERENCE['tile_' + precision]} s)"))
     for p in pairs:
         if (p.preset != "base" and p.preset not in trained) or p.tile != PRESETS[p.preset].crop:
@@ -318,7 +333,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=None,
                         help="torch intra-op threads (default: torch's choice)")
     parser.add_argument("--batch-size", type=int, default=None,
-                        help="tiles per forward for the pair (default: the Predictor's)")
+                        help="tiles per forward, for the batched tiles and the pair "
+                             "(default: the Predictor's)")
     parser.add_argument("--checkpoint", default=None,
                         help="weights for the preset they belong to (else random init)")
     parser.add_argument("--no-pairs", action="store_true", help="skip the 741x500 pairs")
@@ -345,7 +361,9 @@ def measure_preset(name: str, args: argparse.Namespace) -> PresetResult:
     sizes = [BASE_TILE] if model.config.crop == BASE_TILE else [model.config.crop, BASE_TILE]
     tiles, pairs = [], []
     for size in sizes:
-        tiles.append(time_tile(predictor.model, size, args.repeats))
+        batch = args.batch_size or Predictor(model, device="cpu", tile_size=size).batch_size
+        for b in sorted({1, batch}):
+            tiles.append(time_tile(predictor.model, size, args.repeats, b))
         print(f"  {name} {_size(size)} tile done", file=sys.stderr, flush=True)
     if not args.no_pairs:
         pair = reference_pair()

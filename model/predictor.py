@@ -23,6 +23,11 @@ from .tiling import stitch, tile_weights, tile_windows
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 MAX_PIXELS = 40_000_000
+# Default tiles per forward: about this many tokens per tile batch. On this 2-core CPU a
+# batch of ~2k tokens (2 ViT-B tiles of 352x704, 7 tiny tiles of 192x384) ran fastest per
+# tile in bf16: ~8% faster than batch 1 for ViT-B, ~35% for tiny; bigger batches leave the
+# caches and were slower again (bench/inference.py prints batch 1 beside this one).
+TOKENS_PER_BATCH = 2048
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -76,7 +81,7 @@ class Predictor:
         precision: "fp32", "bf16" or "fp16" autocast; the DPT output stays fp32.
         tile_overlap: overlap of neighbouring tiles, 0 to 0.9.
         max_side: downscale so the long side is at most this before inference (None: off).
-        batch_size: tiles per forward pass.
+        batch_size: tiles per forward pass (None: about TOKENS_PER_BATCH tokens' worth).
 
     On CPU the constructor stores the model's conv weights channels-last (a layout change
     only; values, names and shapes stay): oneDNN then runs the DPT head and the patch
@@ -87,7 +92,7 @@ class Predictor:
     def __init__(self, model: UniTT, device: str | torch.device = "auto",
                  precision: str = "fp32", tile_overlap: float = 0.7,
                  max_side: int | None = None, tile_size: tuple[int, int] | None = None,
-                 batch_size: int = 4, max_pixels: int = MAX_PIXELS) -> None:
+                 batch_size: int | None = None, max_pixels: int = MAX_PIXELS) -> None:
         if precision not in _DTYPES:
             raise ValueError(f"precision must be one of {list(_DTYPES)}, got {precision!r}")
         if device == "auto":
@@ -100,9 +105,12 @@ class Predictor:
         self.tile_overlap = _check_overlap(tile_overlap)
         self.max_side = max_side
         self.tile_size = tuple(tile_size or model.config.crop)
-        self.batch_size = batch_size
         self.max_pixels = max_pixels
         p = model.config.patch_size
+        tokens = (self.tile_size[0] // p) * (self.tile_size[1] // p)
+        self.batch_size = max(1, TOKENS_PER_BATCH // tokens) if batch_size is None else batch_size
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be at least 1, got {batch_size}")
         self._mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(1, 3, 1, 1)
         self._std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1)
         if any(s % (2 * p) for s in self.tile_size):

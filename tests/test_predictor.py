@@ -77,6 +77,26 @@ def test_large_images_are_tiled_at_native_scale() -> None:
     assert sum(s[0] for s in stub.seen) == n_tiles and max(s[0] for s in stub.seen) <= 3
 
 
+@pytest.mark.parametrize("tile, batch", [((64, 128), 64), ((192, 384), 7), ((352, 704), 2)])
+def test_default_batch_holds_about_2k_tokens(tile: tuple[int, int], batch: int) -> None:
+    stub = ConstantModel(1.0)
+    assert Predictor(stub, device="cpu", tile_size=tile).batch_size == batch
+    assert Predictor(stub, device="cpu", tile_size=tile, batch_size=3).batch_size == 3
+
+
+def test_default_batch_is_what_predict_runs() -> None:
+    stub = ConstantModel(1.0)
+    predictor = Predictor(stub, device="cpu", tile_size=(192, 384), tile_overlap=0.7)
+    predictor.predict(*_pair(500, 741))
+    assert [s[0] for s in stub.seen] == [7] * 5  # 35 tiles of 192x384 in batches of 7
+
+
+@pytest.mark.parametrize("batch", [0, -2])
+def test_batch_size_must_be_positive(batch: int) -> None:
+    with pytest.raises(ValueError, match="batch_size must be at least 1"):
+        Predictor(ConstantModel(1.0), device="cpu", batch_size=batch)
+
+
 @pytest.mark.parametrize("where", ["constructor", "call"])
 def test_max_side_downscales_and_scales_disparity_up(where: str) -> None:
     stub = ConstantModel(5.0)
