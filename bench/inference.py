@@ -42,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model import PRESETS, Predictor, build_model, load_model  # noqa: E402
 from model.data.evalsets import real_pairs_with_gt  # noqa: E402
+from model.predictor import default_batch_size  # noqa: E402
 from model.tiling import tile_windows  # noqa: E402
 
 BASE_TILE = (352, 704)
@@ -272,14 +273,15 @@ def verdicts(tiles: list[TileResult], pairs: list[PairResult], best_peak: dict[s
              trained: tuple[str, ...] = ()) -> list[str]:
     """One line per target; `trained` names the presets that run real (not random) weights.
 
-    The peak targets are judged on the base tile in the Predictor's batch (the last row of
-    that tile); the lone tile's share is printed beside it."""
+    The peak targets are judged on the base tile in the Predictor's batch (its largest
+    batch); the lone tile's share is printed beside it."""
     def line(ok: bool, text: str) -> str:
         return f"[{'met' if ok else 'NOT met'}] {text}"
 
     out = []
     rows = [t for t in tiles if t.preset == "base" and t.size == BASE_TILE]
-    base, lone = (rows[-1], rows[0]) if rows else (None, None)
+    base = max(rows, key=lambda t: t.batch, default=None)
+    lone = min(rows, key=lambda t: t.batch, default=None)
     if base is None:
         out.append("[not measured] base targets: run with --presets including base")
     else:
@@ -361,7 +363,7 @@ def measure_preset(name: str, args: argparse.Namespace) -> PresetResult:
     sizes = [BASE_TILE] if model.config.crop == BASE_TILE else [model.config.crop, BASE_TILE]
     tiles, pairs = [], []
     for size in sizes:
-        batch = args.batch_size or Predictor(model, device="cpu", tile_size=size).batch_size
+        batch = args.batch_size or default_batch_size(size, model.config.patch_size)
         for b in sorted({1, batch}):
             tiles.append(time_tile(predictor.model, size, args.repeats, b))
         print(f"  {name} {_size(size)} tile done", file=sys.stderr, flush=True)

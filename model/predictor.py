@@ -24,9 +24,10 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 MAX_PIXELS = 40_000_000
 # Default tiles per forward: about this many tokens per tile batch. On this 2-core CPU a
-# batch of ~2k tokens (2 ViT-B tiles of 352x704, 7 tiny tiles of 192x384) ran fastest per
-# tile in bf16: ~8% faster than batch 1 for ViT-B, ~35% for tiny; bigger batches leave the
-# caches and were slower again (bench/inference.py prints batch 1 beside this one).
+# batch of ~2k tokens (2 ViT-B tiles of 352x704, 7 tiny tiles of 192x384) was as fast per
+# tile in bf16 as any batch tried: ~10% faster than batch 1 for ViT-B, ~35% for tiny;
+# bigger batches leave the caches and were slower again (bench/inference.py prints batch 1
+# beside this one).
 TOKENS_PER_BATCH = 2048
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -107,8 +108,8 @@ class Predictor:
         self.tile_size = tuple(tile_size or model.config.crop)
         self.max_pixels = max_pixels
         p = model.config.patch_size
-        tokens = (self.tile_size[0] // p) * (self.tile_size[1] // p)
-        self.batch_size = max(1, TOKENS_PER_BATCH // tokens) if batch_size is None else batch_size
+        self.batch_size = (default_batch_size(self.tile_size, p) if batch_size is None
+                           else batch_size)
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
         self._mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(1, 3, 1, 1)
@@ -247,10 +248,16 @@ class Predictor:
         return (img.permute(1, 2, 0) * 255).round().byte().cpu().numpy()
 
 
+def default_batch_size(tile_size: tuple[int, int], patch_size: int) -> int:
+    """Tiles per forward that hold about TOKENS_PER_BATCH tokens (at least one tile)."""
+    tokens = (tile_size[0] // patch_size) * (tile_size[1] // patch_size)
+    return max(1, TOKENS_PER_BATCH // tokens)
+
+
 def _check_overlap(overlap: float) -> float:
     if not 0.0 <= overlap <= 0.9:
         raise ValueError(f"tile_overlap must be between 0 and 0.9, got {overlap}")
     return float(overlap)
 
 
-__all__ = ["Predictor", "Prediction", "Reconstruction", "as_rgb"]
+__all__ = ["Predictor", "Prediction", "Reconstruction", "as_rgb", "default_batch_size"]

@@ -12,7 +12,7 @@ from PIL import Image
 from torch import nn
 
 from model.config import get_preset
-from model.predictor import IMAGENET_MEAN, Predictor
+from model.predictor import IMAGENET_MEAN, Predictor, default_batch_size
 from model.tiling import tile_offsets
 
 TILE = (64, 128)
@@ -82,6 +82,7 @@ def test_default_batch_holds_about_2k_tokens(tile: tuple[int, int], batch: int) 
     stub = ConstantModel(1.0)
     assert Predictor(stub, device="cpu", tile_size=tile).batch_size == batch
     assert Predictor(stub, device="cpu", tile_size=tile, batch_size=3).batch_size == 3
+    assert default_batch_size(tile, 16) == batch  # what bench/inference.py times
 
 
 def test_default_batch_is_what_predict_runs() -> None:
