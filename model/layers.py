@@ -7,7 +7,6 @@ so that released checkpoints load strictly.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 
 import torch
 import torch.nn.functional as F
@@ -18,21 +17,25 @@ LN_EPS = 1e-6
 
 @dataclass(frozen=True)
 class RotaryPositions:
-    """cos/sin factors of 2-D RoPE for one token sequence, shaped (B or 1, 1, N, head_dim)."""
+    """cos/sin factors of 2-D RoPE for one token sequence.
+
+    `cos`, `sin`: (B or 1, 1, N, head_dim), for head-major `apply_rope`. `token_cos`,
+    `token_sin`: (B or 1, N, 1, head_dim) views for `rope_tokens`, the sin sign-folded:
+    rotate_half(t) * sin == swap_halves_2d(t) * token_sin with token_sin = sin times
+    (-1, +1) per quarter, which saves the negation and one pass over t. Plain fields
+    (no lazy properties) so that torch.compile traces the model in one graph.
+    """
 
     cos: Tensor
     sin: Tensor
+    token_cos: Tensor
+    token_sin: Tensor
 
-    @cached_property
-    def token_major(self) -> tuple[Tensor, Tensor]:
-        """cos and sign-folded sin as (B or 1, N, 1, head_dim) views, for `rope_tokens`.
-
-        rotate_half(t) * sin == swap_halves_2d(t) * signed_sin with signed_sin = sin times
-        (-1, +1) per quarter, which saves the negation and one pass over t.
-        """
-        sin = self.sin.unflatten(-1, (2, 2, self.sin.shape[-1] // 4))  # (..., axis, half, D/2)
-        signed_sin = torch.stack((-sin[..., 0, :], sin[..., 1, :]), dim=-2).flatten(-3)
-        return self.cos.transpose(1, 2), signed_sin.transpose(1, 2)
+    @classmethod
+    def from_tables(cls, cos: Tensor, sin: Tensor) -> RotaryPositions:
+        quarters = sin.unflatten(-1, (2, 2, sin.shape[-1] // 4))  # (..., axis, half, D/2)
+        signed = torch.stack((-quarters[..., 0, :], quarters[..., 1, :]), dim=-2).flatten(-3)
+        return cls(cos, sin, cos.transpose(1, 2), signed.transpose(1, 2))
 
 
 def swap_halves_2d(t: Tensor) -> Tensor:
@@ -49,7 +52,7 @@ def rope_tokens(t: Tensor, rp: RotaryPositions) -> Tensor:
     (B, heads, N, head_dim) views; its output comes back token-major too, so merging the
     heads needs no copy. Same numbers as `apply_rope` up to float rounding.
     """
-    cos, signed_sin = rp.token_major  # (B or 1, N, 1, head_dim)
+    cos, signed_sin = rp.token_cos, rp.token_sin  # (B or 1, N, 1, head_dim)
     if t.dim() == 5:
         cos, signed_sin = cos[:, :, None], signed_sin[:, :, None]
     out = t * cos
@@ -89,10 +92,15 @@ class RoPE2D(nn.Module):
             self._tables[key] = (angles.cos(), angles.sin())
         return self._tables[key]
 
-    def forward(self, positions: Tensor, head_dim: int, dtype: torch.dtype) -> RotaryPositions:
-        """positions: (N, 2) or (B, N, 2) integer (y, x) token coordinates."""
+    def forward(self, positions: Tensor, head_dim: int, dtype: torch.dtype,
+                max_pos: int | None = None) -> RotaryPositions:
+        """positions: (N, 2) or (B, N, 2) integer (y, x) token coordinates, all below
+        `max_pos` (default: read from the positions, which costs a device sync and a
+        torch.compile graph break; the model passes its grid size instead)."""
         half = head_dim // 2
-        max_pos = max(int(positions.max()) + 1, 1)
+        if max_pos is None:
+            max_pos = int(positions.max()) + 1
+        max_pos = max(max_pos, 1)
         # Round the table size up so that tiles of varying size share one cached table.
         cos, sin = self._table(half, 64 * ((max_pos + 63) // 64), positions.device)
         y, x = positions[..., 0], positions[..., 1]
@@ -100,7 +108,7 @@ class RoPE2D(nn.Module):
         sin = torch.cat((sin[y], sin[x]), dim=-1)
         if cos.dim() == 2:
             cos, sin = cos[None], sin[None]
-        return RotaryPositions(cos[:, None].to(dtype), sin[:, None].to(dtype))
+        return RotaryPositions.from_tables(cos[:, None].to(dtype), sin[:, None].to(dtype))
 
 
 def _attend(q: Tensor, k: Tensor, v: Tensor, return_attn: bool) -> tuple[Tensor, Tensor | None]:

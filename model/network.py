@@ -116,11 +116,12 @@ class UniTT(nn.Module):
         """(B, 3, H, W) -> visible tokens after enc_norm (B, N_vis, C), hooked outputs, attn."""
         p = self.config.patch_size
         x = self.patch_embed(img)
-        pos = grid_positions(img.shape[-2] // p, img.shape[-1] // p, img.device)
+        grid = (img.shape[-2] // p, img.shape[-1] // p)
+        pos = grid_positions(*grid, img.device)
         if mask is not None:
             x = keep_visible(x, mask)
             pos = keep_visible(pos.expand(img.shape[0], -1, -1), mask)
-        rp = self.rope(pos, self.config.enc_dim // self.config.enc_heads, x.dtype)
+        rp = self.rope(pos, self.config.enc_dim // self.config.enc_heads, x.dtype, max(grid))
         hooked, attns = {}, []
         last = len(self.enc_blocks) - 1
         for i, blk in enumerate(self.enc_blocks):
@@ -143,7 +144,7 @@ class UniTT(nn.Module):
         if mask is not None:
             x = refill(x, mask, self.mask_token)
         pos = grid_positions(*grid, left.device)
-        rp = self.rope(pos, self.config.dec_dim // self.config.dec_heads, x.dtype)
+        rp = self.rope(pos, self.config.dec_dim // self.config.dec_heads, x.dtype, max(grid))
         offset, last = self.config.enc_depth, len(self.dec_blocks) - 1
         hooked, outputs, attns = {}, [], []
         for i, blk in enumerate(self.dec_blocks):

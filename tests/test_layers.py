@@ -68,6 +68,15 @@ def test_rope_smallest_head_rotates_y_then_x() -> None:
     torch.testing.assert_close(out, expected, **TOL)
 
 
+def test_rope_table_bound_given_or_read_gives_the_same_factors() -> None:
+    pos = random_positions(6)
+    read = RoPE2D()(pos, 16, torch.float64)
+    given = RoPE2D()(pos, 16, torch.float64, max_pos=int(pos.max()) + 40)
+    for a, b in ((read.cos, given.cos), (read.sin, given.sin),
+                 (read.token_cos, given.token_cos), (read.token_sin, given.token_sin)):
+        torch.testing.assert_close(a, b)
+
+
 def test_rope_has_no_parameters_or_state() -> None:
     rope = RoPE2D(100.0)
     rope(random_positions(5), HEAD_DIM, torch.float32)

@@ -314,3 +314,14 @@ def test_from_scratch_init() -> None:
     assert (model.patch_embed.proj.bias == 0).all()
     assert 0.015 < model.mask_token.std().item() < 0.025
     assert not any(isinstance(m, nn.Dropout) for m in model.modules())
+
+
+def test_unmasked_forward_traces_as_one_graph(tiny_model) -> None:
+    """Predictor(compile=True) relies on this: no .item() syncs or lazy properties inside
+    the forward, so torch.compile sees the whole network (backend="eager": tracing only)."""
+    left, right = _views(2)
+    compiled = torch.compile(tiny_model, fullgraph=True, dynamic=False, backend="eager")
+    with torch.no_grad():
+        eager, traced = tiny_model(left, right), compiled(left, right)
+    torch.testing.assert_close(traced.disparity, eager.disparity)
+    torch.testing.assert_close(traced.confidence, eager.confidence)
