@@ -6,6 +6,7 @@ resizing, ImageNet normalisation, tiling and stitching, device, precision and no
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass
 
@@ -83,6 +84,13 @@ class Predictor:
         tile_overlap: overlap of neighbouring tiles, 0 to 0.9.
         max_side: downscale so the long side is at most this before inference (None: off).
         batch_size: tiles per forward pass (None: about TOKENS_PER_BATCH tokens' worth).
+        compile: run unmasked tile batches through `torch.compile` with inductor's weight
+            freezing (the casts to the autocast dtype, the oneDNN weight packing and the
+            bias/GELU epilogues are folded in once). About 1.2x faster per ViT-B bf16 tile
+            on this CPU; the first batch of each tile size compiles for about a minute (the
+            tiny preset: less) and needs a C++ compiler. Partial last batches are padded to
+            the full batch so that one compiled graph serves every pair. The weights are
+            frozen at that first call: build a new Predictor after changing them.
 
     On CPU the constructor stores the model's conv weights channels-last (a layout change
     only; values, names and shapes stay): oneDNN then runs the DPT head and the patch
@@ -93,7 +101,8 @@ class Predictor:
     def __init__(self, model: UniTT, device: str | torch.device = "auto",
                  precision: str = "fp32", tile_overlap: float = 0.7,
                  max_side: int | None = None, tile_size: tuple[int, int] | None = None,
-                 batch_size: int | None = None, max_pixels: int = MAX_PIXELS) -> None:
+                 batch_size: int | None = None, max_pixels: int = MAX_PIXELS,
+                 compile: bool = False) -> None:
         if precision not in _DTYPES:
             raise ValueError(f"precision must be one of {list(_DTYPES)}, got {precision!r}")
         if device == "auto":
@@ -116,6 +125,14 @@ class Predictor:
         self._std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1)
         if any(s % (2 * p) for s in self.tile_size):
             raise ValueError(f"tile size {self.tile_size} must be a multiple of {2 * p}")
+        self.compiled = compile
+        self._tiles = self.model
+        if compile:
+            if self.device.type == "cpu" and not any(map(shutil.which, ("c++", "g++", "clang++"))):
+                raise ValueError("compile=True needs a C++ compiler on PATH (g++ or clang++) "
+                                 "for inductor's CPU kernels: install one or leave compile off")
+            self._tiles = torch.compile(self.model, dynamic=False,
+                                        options={"freezing": True})
 
     # ---------------------------------------------------------------- helpers
     def _autocast(self):
@@ -176,17 +193,25 @@ class Predictor:
                 batch = windows[i:i + self.batch_size]
                 lt = torch.cat([left_t[..., y:y + th, x:x + tw] for y, x in batch])
                 rt = torch.cat([right_t[..., y:y + th, x:x + tw] for y, x in batch])
-                mask = None
-                if mask_ratio > 0:
+                if mask_ratio > 0:  # eager: the masked path is not worth a compiled graph
                     mask = random_token_mask(len(batch), self.model.num_tokens(th, tw),
                                              mask_ratio, generator, self.device)
-                out = self.model(lt, rt, mask)
-                disparity.append(out.disparity.float())
-                log_scale.append(bounded_log_scale(out.confidence.float()))
+                    out = self.model(lt, rt, mask)
+                else:
+                    out = self._run_tiles(lt, rt)
+                disparity.append(out.disparity[:len(batch)].float())
+                log_scale.append(bounded_log_scale(out.confidence[:len(batch)].float()))
         disparity_t, log_scale_t = torch.cat(disparity), torch.cat(log_scale)
         fields = torch.stack((disparity_t, log_scale_t.exp()), dim=1)  # (T, 2, th, tw)
         fused = stitch(fields, tile_weights(log_scale_t), windows, size)
         return self._finish(fused, (h, w), start)
+
+    def _run_tiles(self, left: Tensor, right: Tensor):
+        """One unmasked forward; compiled batches are padded to the full batch size."""
+        short = self.batch_size - len(left)
+        if self.compiled and short > 0:
+            left, right = (torch.cat((t, t[-1:].expand(short, -1, -1, -1))) for t in (left, right))
+        return self._tiles(left, right)
 
     def _finish(self, fields: Tensor, shape: tuple[int, int], start: float) -> Prediction:
         """Back to the input size; px values scale with the x resize ratio."""

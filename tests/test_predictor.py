@@ -11,6 +11,7 @@ import torch
 from PIL import Image
 from torch import nn
 
+from model import build_model
 from model.config import get_preset
 from model.predictor import IMAGENET_MEAN, Predictor, default_batch_size
 from model.tiling import tile_offsets
@@ -90,6 +91,43 @@ def test_default_batch_is_what_predict_runs() -> None:
     predictor = Predictor(stub, device="cpu", tile_size=(192, 384), tile_overlap=0.7)
     predictor.predict(*_pair(500, 741))
     assert [s[0] for s in stub.seen] == [7] * 5  # 35 tiles of 192x384 in batches of 7
+
+
+def test_compiled_batches_are_padded_to_one_shape(monkeypatch) -> None:
+    """Under compile every forward has the full batch (one graph per tile size); the
+    padding tiles are dropped, so the pair comes out as without compile."""
+    monkeypatch.setattr(torch, "compile", lambda model, **kwargs: model)  # no inductor here
+    pair = _pair(100, 300)  # 18 tiles: 4 batches of 4 and one of 2
+    plain, padded = ConstantModel(2.0), ConstantModel(2.0)
+    expected = Predictor(plain, device="cpu", batch_size=4).predict(*pair)
+    got = Predictor(padded, device="cpu", batch_size=4, compile=True).predict(*pair)
+    assert plain.seen[-1][0] < 4 and len(plain.seen) == len(padded.seen)  # a partial batch
+    assert {s[0] for s in padded.seen} == {4}
+    np.testing.assert_array_equal(got.disparity, expected.disparity)
+    # A masked prediction runs the eager network on the real batch.
+    Predictor(padded, device="cpu", batch_size=4, compile=True).predict(*pair, mask_ratio=0.5)
+    assert padded.seen[-1][0] == plain.seen[-1][0]
+
+
+def test_compile_needs_a_cpp_compiler(monkeypatch) -> None:
+    monkeypatch.setattr("model.predictor.shutil.which", lambda name: None)
+    with pytest.raises(ValueError, match="C\\+\\+ compiler"):
+        Predictor(ConstantModel(1.0), device="cpu", compile=True)
+
+
+@pytest.mark.slow
+def test_compiled_predictor_matches_eager(stereo_pair) -> None:
+    """Real inductor with weight freezing, bf16, on the tiny preset (compiles ~30 s)."""
+    torch.manual_seed(0)
+    model = build_model("tiny").eval()
+    eager = Predictor(model, device="cpu", tile_size=TILE, precision="bf16", batch_size=2)
+    compiled = Predictor(model, device="cpu", tile_size=TILE, precision="bf16", batch_size=2,
+                         compile=True)
+    a, b = eager.predict(*stereo_pair), compiled.predict(*stereo_pair)
+    spread = float(a.disparity.max() - a.disparity.min())
+    assert np.abs(b.disparity - a.disparity).mean() < 0.03 * spread
+    assert np.corrcoef(a.disparity.ravel(), b.disparity.ravel())[0, 1] > 0.98
+    np.testing.assert_allclose(b.uncertainty, a.uncertainty, rtol=0.02)
 
 
 @pytest.mark.parametrize("batch", [0, -2])
