@@ -20,6 +20,11 @@ s/tile = s per batch / tiles). The targets are judged on the Predictor's batch, 
 pair is processed. "bf16 cold" is a tile in a fresh autocast region, so it includes casting
 the weights to bf16, which the Predictor does once per call. Networks are randomly
 initialised unless --checkpoint is given.
+
+--compile adds "bf16 compiled": the batched tiles and the pair through the Predictor's
+compile=True path (torch.compile with inductor weight freezing, model.predictor.
+compile_tiles); the first call of each shape compiles (printed as "compile s") and is not
+timed. With it the bf16 peak target is judged on the compiled tiles, the eager share beside.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model import PRESETS, Predictor, build_model, load_model  # noqa: E402
 from model.data.evalsets import real_pairs_with_gt  # noqa: E402
-from model.predictor import default_batch_size  # noqa: E402
+from model.predictor import compile_tiles, default_batch_size  # noqa: E402
 from model.tiling import tile_windows  # noqa: E402
 
 BASE_TILE = (352, 704)
@@ -81,6 +86,8 @@ class TileResult:
     bf16: Timing
     bf16_cold: Timing
     peak: dict[str, float]  # matmul GFLOP/s right before and after the timings, the better
+    bf16_compiled: Timing | None = None  # compile_tiles, bf16 (with --compile)
+    compile_s: float = 0.0  # its first call
 
     def share(self, precision: str, peak: float | None = None) -> float:
         """Achieved GFLOP/s over the matmul peak (the adjacent one unless `peak` is given)."""
@@ -98,15 +105,23 @@ class PairResult:
     bf16_error_px: float  # mean |d_bf16 - d_fp32|
     mean_disparity_px: float  # mean |d_fp32|, for scale
     peak_mib: dict[str, float] = field(default_factory=dict)
+    bf16_compiled: Timing | None = None  # Predictor(compile=True), bf16 (with --compile)
+    compiled_error_px: float = float("nan")  # mean |d_compiled - d_fp32|
 
 
 def timed(fn: Callable[[], object], repeats: int) -> Timing:
-    runs = []
+    return interleaved([fn], repeats)[0]
+
+
+def interleaved(fns: list[Callable[[], object]], repeats: int) -> list[Timing]:
+    """Timings of several functions run in turn, so that they share the host's load."""
+    runs: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        runs.append(time.perf_counter() - start)
-    return Timing(runs)
+        for fn, out in zip(fns, runs, strict=True):
+            start = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - start)
+    return [Timing(r) for r in runs]
 
 
 # ------------------------------------------------------------------ machine peak
@@ -159,10 +174,10 @@ def tile_gflop(model: torch.nn.Module, size: tuple[int, int]) -> float:
 
 
 def time_tile(model: torch.nn.Module, size: tuple[int, int], repeats: int,
-              batch: int = 1) -> TileResult:
+              batch: int = 1, compile: bool = False) -> TileResult:
     """Per-tile timings of forwards of `batch` tiles, each bracketed by peak GEMMs (the
     machine may be shared, so the share of the peak compares with the peak of the same
-    minutes)."""
+    minutes). compile adds bf16 through compile_tiles."""
     left, right = torch.randn(batch, 3, *size), torch.randn(batch, 3, *size)
 
     def forward() -> None:
@@ -174,10 +189,18 @@ def time_tile(model: torch.nn.Module, size: tuple[int, int], repeats: int,
         before = matmul_peak(torch.float32, repeats)[0]
         fp32 = timed(forward, repeats)
         peak["fp32"] = max(before, matmul_peak(torch.float32, repeats)[0])
+        graph, compile_s = None, 0.0
         with torch.autocast("cpu", dtype=torch.bfloat16):
             forward()  # warm-up, and the weights' bf16 copies for this region
+            if compile:
+                graph = compile_tiles(model)
+                start = time.perf_counter()
+                graph(left, right)
+                compile_s = time.perf_counter() - start
             before = matmul_peak(torch.bfloat16, repeats)[0]
-            bf16 = timed(forward, repeats)
+            # eager and compiled in turn: on a shared host they then see the same load
+            runs = [forward] + ([lambda: graph(left, right)] if compile else [])
+            bf16, *compiled = interleaved(runs, repeats)
             peak["bf16"] = max(before, matmul_peak(torch.bfloat16, repeats)[0])
 
         def cold() -> None:
@@ -185,8 +208,12 @@ def time_tile(model: torch.nn.Module, size: tuple[int, int], repeats: int,
                 forward()
 
         bf16_cold = timed(cold, repeats)
+        compiled = compiled[0] if compiled else None
     per_tile = [Timing([t / batch for t in timing.runs]) for timing in (fp32, bf16, bf16_cold)]
-    return TileResult(model.config.name, size, batch, tile_gflop(model, size), *per_tile, peak)
+    if compiled is not None:
+        compiled = Timing([t / batch for t in compiled.runs])
+    return TileResult(model.config.name, size, batch, tile_gflop(model, size), *per_tile, peak,
+                      compiled, compile_s)
 
 
 # ------------------------------------------------------------------ per pair
@@ -210,24 +237,30 @@ def reference_pair() -> tuple[np.ndarray, np.ndarray, str]:
 
 
 def time_pair(model: torch.nn.Module, pair: tuple[np.ndarray, np.ndarray], repeats: int,
-              batch_size: int | None, tile: tuple[int, int] | None = None) -> PairResult:
-    """Predictor.predict on the pair, fp32 then bf16; tile None = the preset's crop."""
+              batch_size: int | None, tile: tuple[int, int] | None = None,
+              compile: bool = False) -> PairResult:
+    """Predictor.predict on the pair, fp32 then bf16 (then bf16 compiled); tile None = the
+    preset's crop."""
     left, right = pair
     results, timings, peaks = {}, {}, {}
-    for precision in ("fp32", "bf16"):
+    runs = [("fp32", False), ("bf16", False)] + [("bf16", True)] * compile
+    for precision, compiled in runs:
         options = {} if batch_size is None else {"batch_size": batch_size}
         predictor = Predictor(model, device="cpu", precision=precision, tile_size=tile,
-                              tile_overlap=PAIR_OVERLAP, **options)
-        predictor.predict(left, right)  # warm-up
+                              tile_overlap=PAIR_OVERLAP, compile=compiled, **options)
+        predictor.predict(left, right)  # warm-up (and the compile)
         reset_peak_rss()
-        timings[precision] = timed(lambda p=predictor: results.__setitem__(
-            p.precision, p.predict(left, right)), repeats)
-        peaks[precision] = peak_rss_mib()
+        key = precision + "_compiled" * compiled
+        timings[key] = timed(lambda p=predictor, k=key: results.__setitem__(
+            k, p.predict(left, right)), repeats)
+        peaks[key] = peak_rss_mib()
     tile = predictor.tile_size
-    d32, d16 = results["fp32"].disparity, results["bf16"].disparity
+    d32 = results["fp32"].disparity
+    error = {k: float(np.abs(r.disparity - d32).mean()) for k, r in results.items()}
     return PairResult(model.config.name, tile, len(tile_windows(*PAIR_SIZE, tile, PAIR_OVERLAP)),
-                      predictor.batch_size, timings["fp32"], timings["bf16"],
-                      float(np.abs(d16 - d32).mean()), float(np.abs(d32).mean()), peaks)
+                      predictor.batch_size, timings["fp32"], timings["bf16"], error["bf16"],
+                      float(np.abs(d32).mean()), peaks, timings.get("bf16_compiled"),
+                      error.get("bf16_compiled", float("nan")))
 
 
 # ------------------------------------------------------------------ report
@@ -239,34 +272,47 @@ def print_tiles(tiles: list[TileResult]) -> None:
     print("\nPer tile (batch = tiles per forward, 1 and the Predictor's; s = min (median) of "
           "the repeats, per tile; %peak = achieved GFLOP/s over the matmul peak measured right "
           "before and after, shown in the last column)")
+    compiled = any(t.bf16_compiled for t in tiles)
     head = (f"{'preset':15s} {'tile HxW':>9s} {'batch':>5s} {'GFLOP':>7s} | {'fp32 s':>15s} "
             f"{'GFLOP/s':>7s} "
             f"{'%peak':>6s} | {'bf16 s':>15s} {'GFLOP/s':>7s} {'%peak':>6s} | "
             f"{'bf16 cold s':>15s} | {'peak fp32/bf16':>14s}")
+    if compiled:
+        head += f" | {'bf16 compiled s':>15s} {'%peak':>6s} {'compile s':>9s}"
     print(head + "\n" + "-" * len(head))
     for t in tiles:
         peaks = f"{t.peak['fp32']:.0f} / {t.peak['bf16']:.0f}"
-        print(f"{t.preset:15s} {_size(t.size):>9s} {t.batch:5d} {t.gflop:7.1f} | "
-              f"{str(t.fp32):>15s} "
-              f"{t.gflop / t.fp32.best:7.0f} {100 * t.share('fp32'):5.1f}% | {str(t.bf16):>15s} "
-              f"{t.gflop / t.bf16.best:7.0f} {100 * t.share('bf16'):5.1f}% | "
-              f"{str(t.bf16_cold):>15s} | {peaks:>14s}")
+        row = (f"{t.preset:15s} {_size(t.size):>9s} {t.batch:5d} {t.gflop:7.1f} | "
+               f"{str(t.fp32):>15s} "
+               f"{t.gflop / t.fp32.best:7.0f} {100 * t.share('fp32'):5.1f}% | {str(t.bf16):>15s} "
+               f"{t.gflop / t.bf16.best:7.0f} {100 * t.share('bf16'):5.1f}% | "
+               f"{str(t.bf16_cold):>15s} | {peaks:>14s}")
+        if t.bf16_compiled is not None:
+            share = t.share("bf16_compiled", t.peak["bf16"])
+            row += f" | {str(t.bf16_compiled):>15s} {100 * share:5.1f}% {t.compile_s:9.0f}"
+        print(row)
 
 
 def print_pairs(pairs: list[PairResult]) -> None:
     print(f"\nPer {PAIR_SIZE[1]}x{PAIR_SIZE[0]} pair (Predictor.predict, overlap {PAIR_OVERLAP}, "
           "tiles of the preset's crop; peak = resident set high-water mark during the runs, "
           "weights included)")
+    compiled = any(p.bf16_compiled for p in pairs)
     head = (f"{'preset':15s} {'tile HxW':>9s} {'tiles':>5s} {'batch':>5s} | {'fp32 s':>15s} "
             f"{'s/tile':>6s} | {'bf16 s':>15s} {'s/tile':>6s} | {'|bf16-fp32| px':>14s} "
             f"{'mean |d| px':>11s} | {'peak MiB fp32/bf16':>18s}")
+    if compiled:
+        head += f" | {'bf16 compiled s':>15s} {'|diff| px':>9s}"
     print(head + "\n" + "-" * len(head))
     for p in pairs:
         peaks = f"{p.peak_mib['fp32']:.0f} / {p.peak_mib['bf16']:.0f}"
-        print(f"{p.preset:15s} {_size(p.tile):>9s} {p.tiles:5d} {p.batch_size:5d} | "
-              f"{str(p.fp32):>15s} {p.fp32.best / p.tiles:6.3f} | {str(p.bf16):>15s} "
-              f"{p.bf16.best / p.tiles:6.3f} | {p.bf16_error_px:14.5f} "
-              f"{p.mean_disparity_px:11.3f} | {peaks:>18s}")
+        row = (f"{p.preset:15s} {_size(p.tile):>9s} {p.tiles:5d} {p.batch_size:5d} | "
+               f"{str(p.fp32):>15s} {p.fp32.best / p.tiles:6.3f} | {str(p.bf16):>15s} "
+               f"{p.bf16.best / p.tiles:6.3f} | {p.bf16_error_px:14.5f} "
+               f"{p.mean_disparity_px:11.3f} | {peaks:>18s}")
+        if p.bf16_compiled is not None:
+            row += f" | {str(p.bf16_compiled):>15s} {p.compiled_error_px:9.5f}"
+        print(row)
 
 
 def verdicts(tiles: list[TileResult], pairs: list[PairResult], best_peak: dict[str, float],
@@ -288,27 +334,41 @@ def verdicts(tiles: list[TileResult], pairs: list[PairResult], best_peak: dict[s
         for precision in ("fp32", "bf16"):
             # The verdict divides by the best peak of the whole run (the conservative
             # denominator on a shared host); the peak of the same minutes is shown beside it.
-            timing, target, best = getattr(base, precision), TARGETS[f"{precision}_peak"], \
-                best_peak[precision]
-            share, adjacent = base.share(precision, best), base.share(precision)
-            cold = f", {base.bf16_cold.best:.2f} s cold" if precision == "bf16" else ""
+            target, best = TARGETS[f"{precision}_peak"], best_peak[precision]
+            kind = precision
+            if precision == "bf16" and base.bf16_compiled is not None:
+                kind = "bf16_compiled"
+            timing = getattr(base, kind)
+            share = base.share(kind, best)
+            adjacent = base.share(kind, base.peak[precision])
+            how = " with Predictor(compile=True)" if kind == "bf16_compiled" else ""
+            extra = ""
+            if precision == "bf16":
+                extra = f", {base.bf16_cold.best:.2f} s cold"
+                if kind == "bf16_compiled":
+                    extra = (f"; eager {base.bf16.best:.2f} s/tile = "
+                             f"{base.share('bf16', best):.1%}")
             out.append(line(share >= target,
-                            f"base {precision} >= {target:.0%} of the {precision} matmul peak: "
-                            f"{share:.1%} ({base.gflop / timing.best:.0f} of the run's best "
-                            f"{best:.0f} GFLOP/s; {adjacent:.1%} of the "
+                            f"base {precision} >= {target:.0%} of the {precision} matmul "
+                            f"peak{how}: {share:.1%} ({base.gflop / timing.best:.0f} of the "
+                            f"run's best {best:.0f} GFLOP/s; {adjacent:.1%} of the "
                             f"{base.peak[precision]:.0f} measured beside it; "
-                            f"{timing.best:.2f} s/tile in batches of {base.batch}{cold}; "
-                            f"a lone tile {getattr(lone, precision).best:.2f} s = "
+                            f"{timing.best:.2f} s/tile in batches of {base.batch}{extra}; "
+                            f"a lone eager tile {getattr(lone, precision).best:.2f} s = "
                             f"{lone.share(precision, best):.1%}; "
                             f"CroCo {CROCO_REFERENCE['tile_' + precision]} s)"))
     for p in pairs:
         if (p.preset != "base" and p.preset not in trained) or p.tile != PRESETS[p.preset].crop:
             continue
         note = "" if p.preset in trained else " (random weights: a weak check, see --checkpoint)"
-        out.append(line(p.bf16_error_px <= TARGETS["bf16_px"],
-                        f"{p.preset} bf16 disparity within {TARGETS['bf16_px']} px mean of fp32: "
-                        f"{p.bf16_error_px:.4f} px on the {PAIR_SIZE[1]}x{PAIR_SIZE[0]} pair, "
-                        f"mean |d| {p.mean_disparity_px:.2f} px{note}"))
+        errors = [("bf16", p.bf16_error_px)]
+        if p.bf16_compiled is not None:
+            errors.append(("bf16 compiled", p.compiled_error_px))
+        for what, error in errors:
+            out.append(line(error <= TARGETS["bf16_px"],
+                            f"{p.preset} {what} disparity within {TARGETS['bf16_px']} px mean "
+                            f"of fp32: {error:.4f} px on the {PAIR_SIZE[1]}x{PAIR_SIZE[0]} "
+                            f"pair, mean |d| {p.mean_disparity_px:.2f} px{note}"))
     base_pair = next((p for p in pairs if p.preset == "base"), None)
     if base_pair is not None:
         out.append(f"[info] base {PAIR_SIZE[1]}x{PAIR_SIZE[0]} pair: fp32 "
@@ -340,6 +400,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--checkpoint", default=None,
                         help="weights for the preset they belong to (else random init)")
     parser.add_argument("--no-pairs", action="store_true", help="skip the 741x500 pairs")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time bf16 through Predictor(compile=True) (torch.compile "
+                             "with weight freezing; about a minute of compiling per shape)")
     return parser.parse_args(argv)
 
 
@@ -365,13 +428,14 @@ def measure_preset(name: str, args: argparse.Namespace) -> PresetResult:
     for size in sizes:
         batch = args.batch_size or default_batch_size(size, model.config.patch_size)
         for b in sorted({1, batch}):
-            tiles.append(time_tile(predictor.model, size, args.repeats, b))
+            tiles.append(time_tile(predictor.model, size, args.repeats, b,
+                                   compile=args.compile and b == batch))
         print(f"  {name} {_size(size)} tile done", file=sys.stderr, flush=True)
     if not args.no_pairs:
         pair = reference_pair()
         for tile in sizes:  # the preset's own tiles first, then 352x704 tiles
             pairs.append(time_pair(predictor.model, pair[:2], args.repeats, args.batch_size,
-                                   tile))
+                                   tile, args.compile))
             print(f"  {name} pair ({_size(tile)} tiles) done", file=sys.stderr, flush=True)
     return PresetResult(tiles, pairs)
 

@@ -84,13 +84,18 @@ class RoPE2D(nn.Module):
         self._tables: dict[tuple, tuple[Tensor, Tensor]] = {}
 
     def _table(self, dim: int, max_pos: int, device: torch.device) -> tuple[Tensor, Tensor]:
+        if torch.compiler.is_compiling():  # a graph computes it (no Python state to guard)
+            return self._compute(dim, max_pos, device)
         key = (dim, max_pos, device)
         if key not in self._tables:
-            inv_freq = 1.0 / self.base ** (torch.arange(0, dim, 2, device=device).float() / dim)
-            angles = torch.arange(max_pos, device=device).float()[:, None] * inv_freq[None]
-            angles = torch.cat((angles, angles), dim=-1)  # (max_pos, dim)
-            self._tables[key] = (angles.cos(), angles.sin())
+            self._tables[key] = self._compute(dim, max_pos, device)
         return self._tables[key]
+
+    def _compute(self, dim: int, max_pos: int, device: torch.device) -> tuple[Tensor, Tensor]:
+        inv_freq = 1.0 / self.base ** (torch.arange(0, dim, 2, device=device).float() / dim)
+        angles = torch.arange(max_pos, device=device).float()[:, None] * inv_freq[None]
+        angles = torch.cat((angles, angles), dim=-1)  # (max_pos, dim)
+        return angles.cos(), angles.sin()
 
     def forward(self, positions: Tensor, head_dim: int, dtype: torch.dtype,
                 max_pos: int | None = None) -> RotaryPositions:

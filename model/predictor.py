@@ -131,8 +131,7 @@ class Predictor:
             if self.device.type == "cpu" and not any(map(shutil.which, ("c++", "g++", "clang++"))):
                 raise ValueError("compile=True needs a C++ compiler on PATH (g++ or clang++) "
                                  "for inductor's CPU kernels: install one or leave compile off")
-            self._tiles = torch.compile(self.model, dynamic=False,
-                                        options={"freezing": True})
+            self._tiles = compile_tiles(self.model)
 
     # ---------------------------------------------------------------- helpers
     def _autocast(self):
@@ -271,6 +270,12 @@ class Predictor:
     def _to_uint8(self, normalised: Tensor, shape: tuple[int, int]) -> np.ndarray:
         img = resize(normalised * self._std + self._mean, shape)[0].clamp(0, 1)
         return (img.permute(1, 2, 0) * 255).round().byte().cpu().numpy()
+
+
+def compile_tiles(model: torch.nn.Module) -> torch.nn.Module:
+    """`model` under torch.compile for inference: one graph per input shape (dynamic=False)
+    and inductor's weight freezing (weights become constants; call under no_grad)."""
+    return torch.compile(model, dynamic=False, options={"freezing": True})
 
 
 def default_batch_size(tile_size: tuple[int, int], patch_size: int) -> int:

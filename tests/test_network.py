@@ -325,3 +325,15 @@ def test_unmasked_forward_traces_as_one_graph(tiny_model) -> None:
         eager, traced = tiny_model(left, right), compiled(left, right)
     torch.testing.assert_close(traced.disparity, eager.disparity)
     torch.testing.assert_close(traced.confidence, eager.confidence)
+
+
+def test_compiled_forward_does_not_recompile_on_the_second_call() -> None:
+    """The RoPE table cache is plain Python state: under compile it must stay out of the
+    graph's guards, or the second call of a fresh model recompiles (a minute for ViT-B)."""
+    torch._dynamo.reset()
+    model = UniTT(get_preset("tiny")).eval()
+    compiled = torch.compile(model, fullgraph=True, dynamic=False, backend="eager")
+    left, right = _views(2)
+    with torch.no_grad(), torch._dynamo.config.patch(error_on_recompile=True):
+        compiled(left, right)
+        compiled(left, right)
