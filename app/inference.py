@@ -83,6 +83,7 @@ class InferenceService:
             tile_overlap=self.settings.tile_overlap,
             max_side=self.settings.max_side,
             tile_size=self.settings.tile_size,
+            compile=self.settings.compile,
         )
         if self.settings.warmup and not self._closing.is_set():
             pair = np.random.default_rng(0).integers(0, 255, _WARMUP_SHAPE, dtype=np.uint8)

@@ -113,3 +113,14 @@ def test_missing_input_and_bad_options_exit_2(tmp_path, pair_files, capsys) -> N
     with pytest.raises(SystemExit) as info:  # argparse: not one of the choices
         main(["predict", *pair_files, "-o", out, "--precision", "fp64"])
     assert info.value.code == 2
+
+
+def test_compile_flag_compiles_the_tiles(tmp_path, pair_files, used_models, monkeypatch) -> None:
+    compiled = []
+    monkeypatch.setattr("torch.compile", lambda net, **kw: compiled.append(kw) or net)
+    out = tmp_path / "disp.npy"
+    assert main(["predict", *pair_files, "-o", str(out), "--checkpoint", "random:tiny",
+                 "--device", "cpu", "--compile"]) == 0
+    assert compiled == [{"dynamic": False, "options": {"freezing": True}}]
+    np.testing.assert_allclose(np.load(out), _expected(used_models[0], *pair_files).disparity,
+                               rtol=1e-5, atol=1e-6)

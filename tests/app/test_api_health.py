@@ -106,3 +106,17 @@ def test_docs_page_uses_local_swagger_assets(api):
     assert "url: '/openapi.json'" in page.text
     redoc = api.get("/redoc")
     assert redoc.status_code == 200 and "cdn." not in redoc.text
+
+
+def test_compile_setting_reaches_the_predictor(tmp_path, monkeypatch):
+    """UNITT_COMPILE=1: the served Predictor compiles its tiles (torch.compile stubbed)."""
+    from app.inference import InferenceService
+    from app.metrics import Metrics
+
+    compiled = []
+    monkeypatch.setattr("torch.compile", lambda net, **kw: compiled.append(net) or net)
+    monkeypatch.setenv("UNITT_COMPILE", "1")
+    settings = make_settings(tmp_path)
+    assert settings.compile
+    active = InferenceService(settings, Metrics()).load("default", "random:tiny")
+    assert active.predictor.compiled and compiled == [active.predictor.model]
