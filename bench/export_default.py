@@ -17,6 +17,7 @@ stages' lines.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import platform
 import tempfile
@@ -82,6 +83,38 @@ def log_summary_lines(run: Path, stage: int) -> list[str]:
     return lines
 
 
+def _folder_digest(folder: str | None) -> str | None:
+    """Content hash of a texture folder (the same images under another path are the same
+    scenes); the path itself when the folder is gone."""
+    if folder is None or not Path(folder).is_dir():
+        return folder
+    digest = hashlib.sha256()
+    for f in sorted(p for p in Path(folder).rglob("*") if p.is_file()):
+        digest.update(f.relative_to(folder).as_posix().encode() + f.read_bytes())
+    return digest.hexdigest()
+
+
+def scene_stream(config: dict) -> tuple:
+    """What defines the sequence of training pairs of a run: sample i of every run with the
+    same stream is the same pair (model.data.batches: the scene seed is a function of
+    (seed, i); its pixels of the generator settings and the textures)."""
+    crop = tuple(config.get("crop") or ())
+    max_disparity = config.get("max_disparity") or (crop[1] / 6 if crop else None)
+    return (config.get("dataset"), config.get("data_root"), config.get("seed", 0), crop,
+            float(max_disparity) if max_disparity else None,
+            _folder_digest(config.get("texture_dir")))
+
+
+def unique_pairs(stages: list[dict]) -> int:
+    """Distinct training pairs over stages: stages on one stream all start at sample 0, so
+    the stream contributes its longest stage's pairs."""
+    longest: dict[tuple, int] = {}
+    for stage in stages:
+        key = scene_stream(stage.get("config", {}))
+        longest[key] = max(longest.get(key, 0), stage["pairs_seen"])
+    return sum(longest.values())
+
+
 def chain_stages(previous: dict, current: dict) -> dict:
     """The summary of a run that continued `previous`: its stages, then totals over them."""
     stages = previous.get("stages") or [{k: previous[k] for k in STAGE_KEYS if k in previous}]
@@ -90,6 +123,7 @@ def chain_stages(previous: dict, current: dict) -> dict:
         "stages": stages,
         "steps": sum(s["steps"] for s in stages),
         "pairs_seen": sum(s["pairs_seen"] for s in stages),
+        "unique_pairs": unique_pairs(stages),
         "train_seconds": sum(s["train_seconds"] for s in stages),
         "validation": current["validation"],
         "config": current["config"],
@@ -118,6 +152,12 @@ def main() -> None:
             json.dumps({"stage": 1, **json.loads(x)}) for x in LOG_SUMMARY.read_text().splitlines()
         ]
         summary = chain_stages(previous, summary)
+        repeats = [i + 1 for i, st in enumerate(summary["stages"][:-1])
+                   if scene_stream(st.get("config", {})) == scene_stream(summary["config"])]
+        if repeats:
+            print(f"warning: stage {stage} trains on the same pair stream as stage(s) "
+                  f"{repeats} (same seed, generator settings and textures): pass a new "
+                  "--seed to `unitt train` for new scenes")
     log_lines = earlier + log_summary_lines(args.run, stage=stage)
     epe32 = held_out_epe(model, args.scenes)
     with tempfile.TemporaryDirectory() as tmp:

@@ -51,3 +51,25 @@ def test_the_log_summary_keeps_every_50th_step_and_every_validation(tmp_path):
     lines = [json.loads(x) for x in export.log_summary_lines(_run(tmp_path, 120, 8), stage=2)]
     assert [r["step"] for r in lines] == [50, 100, 120]
     assert all(r["stage"] == 2 for r in lines) and "val" in lines[-1]
+
+
+def test_unique_pairs_count_a_repeated_pair_stream_once(tmp_path):
+    export = _export_module()
+    a, b = tmp_path / "a", tmp_path / "b"
+    for folder in (a, b):  # the same images under two paths
+        folder.mkdir()
+        (folder / "brick.jpg").write_bytes(b"pixels")
+    base = {"dataset": "synthetic", "seed": 0, "crop": [192, 384], "max_disparity": 64}
+
+    def stage(pairs: int, **config) -> dict:
+        return {"steps": pairs, "pairs_seen": pairs, "train_seconds": 1, "validation": [],
+                "config": {**base, **config}}
+
+    same = [stage(100, texture_dir=str(a)), stage(300, texture_dir=str(b)),
+            stage(200, texture_dir=str(a), max_disparity=None)]  # None = 384 / 6 = 64
+    assert export.unique_pairs(same) == 300
+    assert export.unique_pairs([*same, stage(50, texture_dir=str(a), seed=8)]) == 350
+    (b / "brick.jpg").write_bytes(b"other pixels")
+    assert export.unique_pairs(same) == 300 + 200  # b is its own stream; a: 200 of 100, 200
+    chained = export.chain_stages({"stages": same[:1]}, same[1])
+    assert chained["pairs_seen"] == 400 and chained["unique_pairs"] == 400  # now distinct
