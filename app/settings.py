@@ -33,8 +33,8 @@ class Settings(BaseSettings):
     compile: bool = Field(
         False,
         description="torch.compile the tile batches with weight freezing (model.Predictor "
-        "compile=True): faster, most of all in bf16 on CPU, after a compile at load time of "
-        "up to a minute per model; needs a C++ compiler (not in the Docker image).",
+        "compile=True): the default model's pair about 10% faster in bf16 on CPU, after a "
+        "compile at load time of 10-60 s; needs a C++ compiler (not in the Docker image).",
     )
     tile_overlap: float = Field(0.7, ge=0.0, le=0.9, description="Default tile overlap.")
     max_side: int | None = Field(None, ge=32, description="Default cap on the long image side.")

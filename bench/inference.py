@@ -24,7 +24,7 @@ initialised unless --checkpoint is given.
 --compile adds "bf16 compiled": the batched tiles and the pair through the Predictor's
 compile=True path (torch.compile with inductor weight freezing, model.predictor.
 compile_tiles); the first call of each shape compiles (printed as "compile s") and is not
-timed. With it the bf16 peak target is judged on the compiled tiles, the eager share beside.
+timed. With it the bf16 peak target is judged on the faster of the two, the other beside.
 """
 
 from __future__ import annotations
@@ -335,8 +335,9 @@ def verdicts(tiles: list[TileResult], pairs: list[PairResult], best_peak: dict[s
             # The verdict divides by the best peak of the whole run (the conservative
             # denominator on a shared host); the peak of the same minutes is shown beside it.
             target, best = TARGETS[f"{precision}_peak"], best_peak[precision]
-            kind = precision
-            if precision == "bf16" and base.bf16_compiled is not None:
+            kind = precision  # bf16: the faster of eager and compiled, when both ran
+            if (precision == "bf16" and base.bf16_compiled is not None
+                    and base.bf16_compiled.best < base.bf16.best):
                 kind = "bf16_compiled"
             timing = getattr(base, kind)
             share = base.share(kind, best)
@@ -348,6 +349,9 @@ def verdicts(tiles: list[TileResult], pairs: list[PairResult], best_peak: dict[s
                 if kind == "bf16_compiled":
                     extra = (f"; eager {base.bf16.best:.2f} s/tile = "
                              f"{base.share('bf16', best):.1%}")
+                elif base.bf16_compiled is not None:
+                    extra += (f"; compiled {base.bf16_compiled.best:.2f} s/tile = "
+                              f"{base.share('bf16_compiled', best):.1%}")
             out.append(line(share >= target,
                             f"base {precision} >= {target:.0%} of the {precision} matmul "
                             f"peak{how}: {share:.1%} ({base.gflop / timing.best:.0f} of the "

@@ -86,9 +86,11 @@ class Predictor:
         batch_size: tiles per forward pass (None: about TOKENS_PER_BATCH tokens' worth).
         compile: run unmasked tile batches through `torch.compile` with inductor's weight
             freezing (the casts to the autocast dtype, the oneDNN weight packing and the
-            bias/GELU epilogues are folded in once). About 1.2x faster per ViT-B bf16 tile
-            on this CPU; the first batch of each tile size compiles for about a minute (the
-            tiny preset: less) and needs a C++ compiler. Partial last batches are padded to
+            bias/GELU epilogues are folded in once). On this 2-core CPU in bf16 it made the
+            default (tiny) model's 741x500 pair about 10% faster (0.55-0.59 s against
+            0.63-0.65 s), but not ViT-B tiles (1.05-1.18 s against 0.94-1.02 s eager): the
+            fused elementwise work matters for small widths. The first batch of each tile
+            size compiles (10-60 s), which needs a C++ compiler. Partial last batches are padded to
             the full batch so that one compiled graph serves every pair. The weights are
             frozen at that first call: build a new Predictor after changing them.
 
