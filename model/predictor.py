@@ -90,9 +90,9 @@ class Predictor:
             default (tiny) model's 741x500 pair about 10% faster (0.55-0.59 s against
             0.63-0.65 s), but not ViT-B tiles (1.05-1.18 s against 0.94-1.02 s eager): the
             fused elementwise work matters for small widths. The first batch of each tile
-            size compiles (10-60 s), which needs a C++ compiler. Partial last batches are padded to
-            the full batch so that one compiled graph serves every pair. The weights are
-            frozen at that first call: build a new Predictor after changing them.
+            size compiles (10-60 s), which needs a C++ compiler. Partial last batches are
+            padded to the full batch so that one compiled graph serves every pair. The
+            weights are frozen at that first call: build a new Predictor after changing them.
 
     On CPU the constructor stores the model's conv weights channels-last (a layout change
     only; values, names and shapes stay): oneDNN then runs the DPT head and the patch
