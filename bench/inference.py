@@ -189,7 +189,7 @@ def time_tile(model: torch.nn.Module, size: tuple[int, int], repeats: int,
         before = matmul_peak(torch.float32, repeats)[0]
         fp32 = timed(forward, repeats)
         peak["fp32"] = max(before, matmul_peak(torch.float32, repeats)[0])
-        graph, compile_s = None, 0.0
+        compile_s = 0.0
         with torch.autocast("cpu", dtype=torch.bfloat16):
             forward()  # warm-up, and the weights' bf16 copies for this region
             if compile:
@@ -208,12 +208,10 @@ def time_tile(model: torch.nn.Module, size: tuple[int, int], repeats: int,
                 forward()
 
         bf16_cold = timed(cold, repeats)
-        compiled = compiled[0] if compiled else None
-    per_tile = [Timing([t / batch for t in timing.runs]) for timing in (fp32, bf16, bf16_cold)]
-    if compiled is not None:
-        compiled = Timing([t / batch for t in compiled.runs])
-    return TileResult(model.config.name, size, batch, tile_gflop(model, size), *per_tile, peak,
-                      compiled, compile_s)
+    fp32, bf16, bf16_cold, *compiled = [Timing([t / batch for t in timing.runs])
+                                        for timing in (fp32, bf16, bf16_cold, *compiled)]
+    return TileResult(model.config.name, size, batch, tile_gflop(model, size), fp32, bf16,
+                      bf16_cold, peak, compiled[0] if compiled else None, compile_s)
 
 
 # ------------------------------------------------------------------ per pair
