@@ -13,6 +13,66 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 LN_EPS = 1e-6
+# oneDNN's fused linear (bias and activation in the GEMM epilogue), in CPU builds of torch.
+_ONEDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn,
+                                                                   "_linear_pointwise")
+
+
+class Linear(nn.Linear):
+    """nn.Linear, optionally followed by the exact (erf) GELU, with a fused CPU bf16 path.
+
+    In bf16 on CPU, F.linear first writes the broadcast bias into the output and then
+    accumulates the GEMM onto it, and a GELU after it is one more pass: together about
+    a third of the time of a ViT-B MLP's first layer on this machine (bench/inference.py
+    shows the effect on whole tiles). oneDNN's linear applies the bias and the GELU in
+    the GEMM's epilogue instead. That path is taken only for inference (no gradient
+    recorded) on CPU in bf16 (autocast or bf16 weights), outside torch.compile (inductor
+    fuses on its own); everything else is exactly nn.Linear. Under autocast the bf16 copy
+    of the weights is cached on the module (half the fp32 weights' memory, kept while they
+    are unchanged) instead of being cast again on every forward.
+    """
+
+    def __init__(self, in_features: int, out_features: int, bias: bool = True,
+                 activation: str | None = None) -> None:
+        if activation not in (None, "gelu"):
+            raise ValueError(f"activation must be None or 'gelu', got {activation!r}")
+        super().__init__(in_features, out_features, bias=bias)
+        self.activation = activation
+        self._cast_key: tuple | None = None
+        self._cast: tuple[Tensor, Tensor | None] = (self.weight, self.bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        dtype = self._fused_dtype(x)
+        if dtype is None:
+            out = F.linear(x, self.weight, self.bias)
+            return out if self.activation is None else F.gelu(out)
+        weight, bias = self._weights_as(dtype)
+        attr = "none" if self.activation is None else self.activation
+        return torch.ops.mkldnn._linear_pointwise(x.to(dtype), weight, bias, attr, [], "none")
+
+    def _fused_dtype(self, x: Tensor) -> torch.dtype | None:
+        if (not _ONEDNN_LINEAR or torch.is_grad_enabled() or x.device.type != "cpu"
+                or torch.compiler.is_compiling()):
+            return None
+        if torch.is_autocast_enabled("cpu"):
+            dtype = torch.get_autocast_dtype("cpu")
+        elif x.dtype == self.weight.dtype:
+            dtype = x.dtype
+        else:
+            return None  # F.linear's own dtype error
+        return dtype if dtype == torch.bfloat16 else None
+
+    def _weights_as(self, dtype: torch.dtype) -> tuple[Tensor, Tensor | None]:
+        weight, bias = self.weight, self.bias
+        if weight.dtype == dtype and (bias is None or bias.dtype == dtype):
+            return weight, bias
+        key = (dtype, weight.data_ptr(), weight._version,
+               None if bias is None else (bias.data_ptr(), bias._version))
+        if key != self._cast_key:
+            self._cast = (weight.detach().to(dtype),
+                          None if bias is None else bias.detach().to(dtype))
+            self._cast_key = key
+        return self._cast
 
 
 @dataclass(frozen=True)
@@ -41,7 +101,8 @@ class RotaryPositions:
 def swap_halves_2d(t: Tensor) -> Tensor:
     """[t1, t2] -> [t2, t1] within the y half and the x half of the last axis (no sign)."""
     t4 = t.unflatten(-1, (2, 2, t.shape[-1] // 4))  # (..., axis, half, D/2)
-    return torch.stack((t4[..., 1, :], t4[..., 0, :]), dim=-2).flatten(-3)  # 2x faster than flip
+    # cat of slices: 3x faster than stacking the selected halves (ViT-B bf16 q and k here)
+    return torch.cat((t4[..., 1:, :], t4[..., :1, :]), dim=-2).flatten(-3)
 
 
 def rope_tokens(t: Tensor, rp: RotaryPositions) -> Tensor:
@@ -62,7 +123,7 @@ def rope_tokens(t: Tensor, rp: RotaryPositions) -> Tensor:
 def rotate_half_2d(t: Tensor) -> Tensor:
     """rotate_half applied to the y half and the x half of the last axis separately."""
     t4 = t.unflatten(-1, (2, 2, t.shape[-1] // 4))  # (..., axis, half, D/2)
-    return torch.stack((-t4[..., 1, :], t4[..., 0, :]), dim=-2).flatten(-3)
+    return torch.cat((-t4[..., 1:, :], t4[..., :1, :]), dim=-2).flatten(-3)
 
 
 def apply_rope(t: Tensor, rp: RotaryPositions) -> Tensor:
@@ -130,8 +191,8 @@ class Attention(nn.Module):
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
         self.heads = heads
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj = nn.Linear(dim, dim)
+        self.qkv = Linear(dim, 3 * dim)
+        self.proj = Linear(dim, dim)
 
     def forward(self, x: Tensor, rp: RotaryPositions,
                 return_attn: bool = False) -> tuple[Tensor, Tensor | None]:
@@ -149,10 +210,10 @@ class CrossAttention(nn.Module):
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
         self.heads = heads
-        self.projq = nn.Linear(dim, dim)
-        self.projk = nn.Linear(dim, dim)
-        self.projv = nn.Linear(dim, dim)
-        self.proj = nn.Linear(dim, dim)
+        self.projq = Linear(dim, dim)
+        self.projk = Linear(dim, dim)
+        self.projv = Linear(dim, dim)
+        self.proj = Linear(dim, dim)
 
     def _split(self, t: Tensor) -> Tensor:
         B, N, C = t.shape
@@ -170,12 +231,11 @@ class CrossAttention(nn.Module):
 class Mlp(nn.Module):
     def __init__(self, dim: int, hidden: int) -> None:
         super().__init__()
-        self.fc1 = nn.Linear(dim, hidden)
-        self.act = nn.GELU()
-        self.fc2 = nn.Linear(hidden, dim)
+        self.fc1 = Linear(dim, hidden, activation="gelu")  # exact GELU, as in CroCo
+        self.fc2 = Linear(hidden, dim)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.fc2(self.act(self.fc1(x)))
+        return self.fc2(self.fc1(x))
 
 
 class EncoderBlock(nn.Module):

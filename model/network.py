@@ -13,7 +13,7 @@ from torch import Tensor, nn
 
 from .config import ModelConfig
 from .dpt import DPT, DisparityHead
-from .layers import LN_EPS, DecoderAttention, DecoderBlock, EncoderBlock, RoPE2D
+from .layers import LN_EPS, DecoderAttention, DecoderBlock, EncoderBlock, Linear, RoPE2D
 from .losses import uncertainty_from_confidence
 
 
@@ -83,11 +83,11 @@ class UniTT(nn.Module):
             EncoderBlock(c.enc_dim, c.enc_heads, c.mlp_ratio) for _ in range(c.enc_depth))
         self.enc_norm = nn.LayerNorm(c.enc_dim, eps=LN_EPS)
         self.mask_token = nn.Parameter(torch.zeros(1, 1, c.dec_dim))
-        self.decoder_embed = nn.Linear(c.enc_dim, c.dec_dim)
+        self.decoder_embed = Linear(c.enc_dim, c.dec_dim)
         self.dec_blocks = nn.ModuleList(
             DecoderBlock(c.dec_dim, c.dec_heads, c.mlp_ratio) for _ in range(c.dec_depth))
         self.dec_norm = nn.LayerNorm(c.dec_dim, eps=LN_EPS)
-        self.prediction_head = nn.Linear(c.dec_dim, p * p * 3)
+        self.prediction_head = Linear(c.dec_dim, p * p * 3)
         self.head = DisparityHead(DPT(c.hook_dims(), c.dpt_layer_dims, c.dpt_feature_dim,
                                       c.dpt_head_dim, c.dpt_last_dim))
         self.hooks = c.hooks

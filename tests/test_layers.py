@@ -11,9 +11,11 @@ from model.layers import (
     CrossAttention,
     DecoderBlock,
     EncoderBlock,
+    Linear,
     RoPE2D,
     apply_rope,
 )
+from model.layers import _ONEDNN_LINEAR
 
 HEAD_DIM = 16
 # The cos/sin tables are float32 (as upstream), so even float64 inputs agree to ~1e-6 only.
@@ -216,7 +218,8 @@ def test_encoder_block_is_pre_norm() -> None:
     x = torch.randn(1, 6, dim, dtype=torch.float64)
     rp = RoPE2D()(random_positions(6), dim // 2, torch.float64)
     h = x + blk.attn(blk.norm1(x), rp)[0]
-    expected = h + blk.mlp.fc2(nn.functional.gelu(blk.mlp.fc1(blk.norm2(h))))
+    fc1 = blk.mlp.fc1
+    expected = h + blk.mlp.fc2(nn.functional.gelu(nn.functional.linear(blk.norm2(h), fc1.weight, fc1.bias)))
     torch.testing.assert_close(blk(x, rp)[0], expected)
     assert blk.mlp.fc1.out_features == 4 * dim
 
@@ -242,9 +245,77 @@ def test_blocks_use_reference_norms_activation_and_no_dropout() -> None:
     blk = DecoderBlock(32, 2)
     norms = [m for m in blk.modules() if isinstance(m, nn.LayerNorm)]
     assert len(norms) == 4 and all(m.eps == 1e-6 for m in norms)
-    assert all(m.approximate == "none" for m in blk.modules() if isinstance(m, nn.GELU))
+    assert not any(isinstance(m, nn.GELU) for m in blk.modules())  # fused into fc1
+    assert blk.mlp.fc1.activation == "gelu" and blk.mlp.fc2.activation is None
     assert not any(isinstance(m, nn.Dropout) for m in blk.modules())
     linears = {n: m for n, m in blk.named_modules() if isinstance(m, nn.Linear)}
     assert all(m.bias is not None for m in linears.values())
     assert set(linears) == {"attn.qkv", "attn.proj", "cross_attn.projq", "cross_attn.projk",
                             "cross_attn.projv", "cross_attn.proj", "mlp.fc1", "mlp.fc2"}
+
+
+def _fused_calls(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    calls: list[str] = []
+    fused = torch.ops.mkldnn._linear_pointwise
+
+    def spy(x, w, b, attr, scalars, algorithm):
+        calls.append(attr)
+        return fused(x, w, b, attr, scalars, algorithm)
+
+    monkeypatch.setattr(torch.ops.mkldnn, "_linear_pointwise", spy)
+    return calls
+
+
+@pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
+@pytest.mark.parametrize("activation", [None, "gelu"])
+def test_linear_fused_bf16_path_matches_autocast_linear(
+        activation: str | None, monkeypatch: pytest.MonkeyPatch) -> None:
+    torch.manual_seed(0)
+    lin = Linear(64, 96, activation=activation)
+    x = torch.randn(2, 10, 64)
+    calls = _fused_calls(monkeypatch)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        got = lin(x)
+        plain = nn.functional.linear(x, lin.weight, lin.bias)
+        expected = plain if activation is None else nn.functional.gelu(plain.float())
+    assert calls == ["none" if activation is None else "gelu"]
+    assert got.dtype == torch.bfloat16 and got.shape == (2, 10, 96)
+    # bf16 rounding of the output (and, unfused, of the pre-activation): a few ulp
+    torch.testing.assert_close(got.float(), expected.float(), atol=0.03, rtol=0.02)
+
+
+@pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
+def test_linear_fused_path_recasts_changed_weights(monkeypatch: pytest.MonkeyPatch) -> None:
+    lin = Linear(8, 4)
+    x = torch.randn(3, 8)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        lin(x)
+        cached = lin._cast[0]
+        assert lin(x) is not None and lin._cast[0] is cached  # no second cast
+        lin.weight.mul_(2)  # in place, as load_state_dict does
+        got = lin(x)
+    assert lin._cast[0] is not cached
+    torch.testing.assert_close(got.float(), nn.functional.linear(x, lin.weight, lin.bias),
+                               atol=0.05, rtol=0.02)
+
+
+@pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
+def test_linear_takes_the_plain_path_for_training_fp32_and_mixed_dtypes(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    lin = Linear(8, 4, activation="gelu")
+    x = torch.randn(3, 8, requires_grad=True)
+    calls = _fused_calls(monkeypatch)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        lin(x).float().sum().backward()  # gradients: autocast F.linear
+    assert lin.weight.grad is not None
+    with torch.no_grad():
+        torch.testing.assert_close(lin(x), nn.functional.gelu(nn.functional.linear(
+            x, lin.weight, lin.bias)))  # fp32
+        with pytest.raises(RuntimeError):
+            lin(x.bfloat16())  # bf16 input, fp32 weights: F.linear's own error
+    assert calls == []
+
+
+def test_linear_rejects_unknown_activation() -> None:
+    with pytest.raises(ValueError, match="activation must be None or 'gelu'"):
+        Linear(4, 4, activation="relu")
