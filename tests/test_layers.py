@@ -300,19 +300,29 @@ def test_linear_fused_path_recasts_changed_weights(monkeypatch: pytest.MonkeyPat
 
 
 @pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
-def test_linear_takes_the_plain_path_for_training_fp32_and_mixed_dtypes(
+def test_linear_fused_fp32_inference_equals_f_linear(monkeypatch: pytest.MonkeyPatch) -> None:
+    lin = Linear(32, 48, activation="gelu")
+    x = torch.randn(4, 32)
+    calls = _fused_calls(monkeypatch)
+    with torch.no_grad():
+        got = lin(x)
+    assert calls == ["gelu"]
+    torch.testing.assert_close(got, nn.functional.gelu(nn.functional.linear(
+        x, lin.weight, lin.bias)), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
+def test_linear_takes_the_plain_path_for_training_and_mixed_dtypes(
         monkeypatch: pytest.MonkeyPatch) -> None:
     lin = Linear(8, 4, activation="gelu")
     x = torch.randn(3, 8, requires_grad=True)
     calls = _fused_calls(monkeypatch)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         lin(x).float().sum().backward()  # gradients: autocast F.linear
+    lin(x).sum().backward()  # fp32 with gradients
     assert lin.weight.grad is not None
-    with torch.no_grad():
-        torch.testing.assert_close(lin(x), nn.functional.gelu(nn.functional.linear(
-            x, lin.weight, lin.bias)))  # fp32
-        with pytest.raises(RuntimeError):
-            lin(x.bfloat16())  # bf16 input, fp32 weights: F.linear's own error
+    with torch.no_grad(), pytest.raises(RuntimeError):
+        lin(x.bfloat16())  # bf16 input, fp32 weights: F.linear's own error
     assert calls == []
 
 
