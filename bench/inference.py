@@ -47,6 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model import PRESETS, Predictor, build_model, load_model  # noqa: E402
 from model.data.evalsets import real_pairs_with_gt  # noqa: E402
+from model.layers import FLOP_FORMULAS  # noqa: E402
 from model.predictor import compile_tiles, default_batch_size  # noqa: E402
 from model.tiling import tile_windows  # noqa: E402
 
@@ -165,7 +166,9 @@ def _cpu_flash_flop(query_shape, key_shape, value_shape, *args, out_shape=None, 
 def tile_gflop(model: torch.nn.Module, size: tuple[int, int]) -> float:
     """GFLOP of one forward on a (1, 3, H, W) pair; counts the CPU flash-attention kernel."""
     # torch's table covers the CUDA attention kernels only; the CPU one has the same formula.
-    mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_flash_flop}
+    # FLOP_FORMULAS: the fused linear of model.layers.Linear, counted as F.linear.
+    mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_flash_flop,
+               **FLOP_FORMULAS}
     counter = FlopCounterMode(display=False, custom_mapping=mapping)
     left, right = torch.randn(1, 3, *size), torch.randn(1, 3, *size)
     with torch.no_grad(), counter:

@@ -6,6 +6,7 @@ so that released checkpoints load strictly.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -74,6 +75,15 @@ class Linear(nn.Linear):
                           None if bias is None else bias.detach().to(dtype))
             self._cast_key = key
         return self._cast
+
+
+def _fused_linear_flop(x_shape, w_shape, *args, out_shape=None, **kwargs) -> int:
+    return 2 * math.prod(x_shape[:-1]) * w_shape[0] * w_shape[1]  # as torch counts addmm
+
+
+# torch.utils.flop_counter's table has aten's matmuls only: pass this as its custom_mapping
+# so that Linear's fused inference path is counted like F.linear.
+FLOP_FORMULAS = {torch.ops.mkldnn._linear_pointwise: _fused_linear_flop} if _ONEDNN_LINEAR else {}
 
 
 @dataclass(frozen=True)

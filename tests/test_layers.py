@@ -15,7 +15,7 @@ from model.layers import (
     RoPE2D,
     apply_rope,
 )
-from model.layers import _ONEDNN_LINEAR
+from model.layers import _ONEDNN_LINEAR, FLOP_FORMULAS
 
 HEAD_DIM = 16
 # The cos/sin tables are float32 (as upstream), so even float64 inputs agree to ~1e-6 only.
@@ -329,3 +329,19 @@ def test_linear_takes_the_plain_path_for_training_and_mixed_dtypes(
 def test_linear_rejects_unknown_activation() -> None:
     with pytest.raises(ValueError, match="activation must be None or 'gelu'"):
         Linear(4, 4, activation="relu")
+
+
+@pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
+def test_flop_formulas_count_the_fused_path_like_f_linear() -> None:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    blk = EncoderBlock(32, 2)
+    x, rp = torch.randn(2, 6, 32), RoPE2D()(random_positions(6), 16, torch.float32)
+    counts = []
+    for grad in (True, False):  # F.linear, then the fused path
+        counter = FlopCounterMode(display=False, custom_mapping=FLOP_FORMULAS)
+        with torch.set_grad_enabled(grad), counter:
+            blk(x, rp)
+        counts.append(counter.get_total_flops())
+    linear_flops = 2 * 2 * 6 * (32 * 96 + 32 * 32 + 2 * 32 * 128)
+    assert counts[0] == counts[1] and counts[0] >= linear_flops
