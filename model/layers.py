@@ -40,8 +40,9 @@ class Linear(nn.Linear):
             raise ValueError(f"activation must be None or 'gelu', got {activation!r}")
         super().__init__(in_features, out_features, bias=bias)
         self.activation = activation
-        self._cast_key: tuple | None = None
-        self._cast: tuple[Tensor, Tensor | None] = (self.weight, self.bias)
+        # (key, weight, bias) in one attribute, so that threads sharing the module never
+        # see a key beside the tensors of another
+        self._cast: tuple[tuple, Tensor, Tensor | None] | None = None
 
     def forward(self, x: Tensor) -> Tensor:
         dtype = self._fused_dtype(x)
@@ -70,11 +71,12 @@ class Linear(nn.Linear):
             return weight, bias
         key = (dtype, weight.data_ptr(), weight._version,
                None if bias is None else (bias.data_ptr(), bias._version))
-        if key != self._cast_key:
-            self._cast = (weight.detach().to(dtype),
-                          None if bias is None else bias.detach().to(dtype))
-            self._cast_key = key
-        return self._cast
+        cast = self._cast
+        if cast is None or cast[0] != key:
+            cast = (key, weight.detach().to(dtype),
+                    None if bias is None else bias.detach().to(dtype))
+            self._cast = cast
+        return cast[1], cast[2]
 
 
 def _fused_linear_flop(x_shape, w_shape, *args, out_shape=None, **kwargs) -> int:

@@ -290,11 +290,11 @@ def test_linear_fused_path_recasts_changed_weights(monkeypatch: pytest.MonkeyPat
     x = torch.randn(3, 8)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         lin(x)
-        cached = lin._cast[0]
-        assert lin(x) is not None and lin._cast[0] is cached  # no second cast
+        cached = lin._cast[1]
+        assert lin(x) is not None and lin._cast[1] is cached  # no second cast
         lin.weight.mul_(2)  # in place, as load_state_dict does
         got = lin(x)
-    assert lin._cast[0] is not cached
+    assert lin._cast[1] is not cached
     torch.testing.assert_close(got.float(), nn.functional.linear(x, lin.weight, lin.bias),
                                atol=0.05, rtol=0.02)
 
