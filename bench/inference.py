@@ -18,7 +18,8 @@ conv weights channels-last, bf16 autocast), once one at a time (the latency of a
 and once in the Predictor's batch of tiles (about 2k tokens per forward: 2 tiles of 352x704;
 s/tile = s per batch / tiles). The targets are judged on the Predictor's batch, the way a
 pair is processed. "bf16 cold" is a tile in a fresh autocast region, so it includes casting
-the weights to bf16, which the Predictor does once per call. Networks are randomly
+the conv weights to bf16, which autocast does once per Predictor call (the transformer's
+linears keep their bf16 copies across calls, model.layers.Linear). Networks are randomly
 initialised unless --checkpoint is given.
 
 --compile adds "bf16 compiled": the batched tiles and the pair through the Predictor's

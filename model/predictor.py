@@ -87,8 +87,9 @@ class Predictor:
         compile: run unmasked tile batches through `torch.compile` with inductor's weight
             freezing (the casts to the autocast dtype, the oneDNN weight packing and the
             bias/GELU epilogues are folded in once). On this 2-core CPU in bf16 it made the
-            default (tiny) model's 741x500 pair about 10% faster (0.55-0.59 s against
-            0.63-0.65 s), but not ViT-B tiles (1.05-1.18 s against 0.94-1.02 s eager): the
+            default (tiny) model's 741x500 pair 10-20% faster (0.62 s against 0.76 s in one
+            run of bench/inference.py, eager with its fused linears), but not ViT-B tiles
+            (1.05-1.18 s against 0.94-1.02 s eager, before eager fused its linears): the
             fused elementwise work matters for small widths. The first batch of each tile
             size compiles (10-60 s), which needs a C++ compiler. Partial last batches are
             padded to the full batch so that one compiled graph serves every pair. The
