@@ -10,6 +10,14 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     GRADIO_ANALYTICS_ENABLED=False
 
+# jemalloc for the server (LD_PRELOAD below): it keeps freed activations for reuse, where
+# glibc unmaps them and faults them in again on every forward (about 110,000 page faults per
+# pair of ViT-B tiles). A ViT-B bf16 tile ran about 6% faster with it here.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libjemalloc2 \
+    && rm -rf /var/lib/apt/lists/* \
+    && ln -s "$(dpkg -L libjemalloc2 | grep '/libjemalloc.so.2$')" /usr/local/lib/libjemalloc.so.2
+
 # torch first, as CPU wheels from the PyTorch index, so the project's `torch` requirement
 # is already met and no CUDA wheels are pulled in.
 RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
@@ -27,6 +35,10 @@ RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin unitt \
     && mkdir -p /data/jobs /data/checkpoints /data/datasets \
     && chown -R unitt:unitt /data
 USER unitt
+
+# Freed memory is kept (no decay): resident memory stays at the high-water mark.
+ENV LD_PRELOAD=/usr/local/lib/libjemalloc.so.2 \
+    MALLOC_CONF=background_thread:false,dirty_decay_ms:-1,muzzy_decay_ms:-1,oversize_threshold:0
 
 ENV UNITT_HOST=0.0.0.0 \
     UNITT_PORT=7860 \

@@ -22,6 +22,12 @@ the conv weights to bf16, which autocast does once per Predictor call (the trans
 linears keep their bf16 copies across calls, model.layers.Linear). Networks are randomly
 initialised unless --checkpoint is given.
 
+The header names the malloc in use. The Docker image preloads jemalloc, which kept a ViT-B
+bf16 tile about 6% faster here than glibc's malloc; to time it that way:
+    LD_PRELOAD=/usr/lib/x86_64-linux-gnu/libjemalloc.so.2 \
+    MALLOC_CONF=background_thread:false,dirty_decay_ms:-1,muzzy_decay_ms:-1,oversize_threshold:0 \
+    python bench/inference.py --presets base
+
 --compile adds "bf16 compiled": the batched tiles and the pair through the Predictor's
 compile=True path (torch.compile with inductor weight freezing, model.predictor.
 compile_tiles); the first call of each shape compiles (printed as "compile s") and is not
@@ -148,6 +154,14 @@ def reset_peak_rss() -> bool:
         return True
     except OSError:
         return False
+
+
+def allocator() -> str:
+    """jemalloc, tcmalloc or mimalloc when one is loaded (LD_PRELOAD), else the C library's."""
+    maps = Path("/proc/self/maps")
+    text = maps.read_text() if maps.exists() else ""
+    return next((name for name in ("jemalloc", "tcmalloc", "mimalloc") if f"lib{name}" in text),
+                "the C library's")
 
 
 def peak_rss_mib() -> float:
@@ -457,7 +471,8 @@ def main(argv: list[str] | None = None) -> None:
     trained = (load_model(args.checkpoint).config.name,) if args.checkpoint else ()
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU capability "
-          f"{torch.backends.cpu.get_cpu_capability()}, repeats {args.repeats}")
+          f"{torch.backends.cpu.get_cpu_capability()}, repeats {args.repeats}, "
+          f"malloc {allocator()}")
     peak32, t32 = matmul_peak(torch.float32, args.repeats)
     peak16, t16 = matmul_peak(torch.bfloat16, args.repeats)
     print(f"matmul peak at start (best of {PEAK_SIZES} squares): fp32 {peak32:.0f} "

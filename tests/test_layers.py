@@ -7,6 +7,8 @@ import torch
 from torch import nn
 
 from model.layers import (
+    _ONEDNN_LINEAR,
+    FLOP_FORMULAS,
     Attention,
     CrossAttention,
     DecoderBlock,
@@ -15,7 +17,6 @@ from model.layers import (
     RoPE2D,
     apply_rope,
 )
-from model.layers import _ONEDNN_LINEAR, FLOP_FORMULAS
 
 HEAD_DIM = 16
 # The cos/sin tables are float32 (as upstream), so even float64 inputs agree to ~1e-6 only.
@@ -219,7 +220,8 @@ def test_encoder_block_is_pre_norm() -> None:
     rp = RoPE2D()(random_positions(6), dim // 2, torch.float64)
     h = x + blk.attn(blk.norm1(x), rp)[0]
     fc1 = blk.mlp.fc1
-    expected = h + blk.mlp.fc2(nn.functional.gelu(nn.functional.linear(blk.norm2(h), fc1.weight, fc1.bias)))
+    hidden = nn.functional.gelu(nn.functional.linear(blk.norm2(h), fc1.weight, fc1.bias))
+    expected = h + blk.mlp.fc2(hidden)
     torch.testing.assert_close(blk(x, rp)[0], expected)
     assert blk.mlp.fc1.out_features == 4 * dim
 

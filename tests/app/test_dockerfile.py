@@ -76,3 +76,15 @@ def test_copied_paths_exist_and_dockerignore(instructions):
     ignored = (REPO / ".dockerignore").read_text().split()
     for path in (".git", ".venv", "tests", "jobs"):
         assert path in ignored
+
+
+def test_jemalloc_is_installed_before_it_is_preloaded_for_the_server(instructions):
+    runs = [i for i, (w, _) in enumerate(instructions) if w == "RUN"]
+    install = next(i for i in runs if "libjemalloc2" in instructions[i][1])
+    preload = next(i for i, (w, rest) in enumerate(instructions)
+                   if w == "ENV" and "LD_PRELOAD=" in rest)
+    link = re.search(r"/usr/local/lib/libjemalloc\.so\.2", instructions[install][1])
+    assert link and "LD_PRELOAD=/usr/local/lib/libjemalloc.so.2" in instructions[preload][1]
+    # after every pip RUN, so the build steps keep glibc's malloc
+    assert all(i < preload for i in runs if "pip install" in instructions[i][1])
+    assert "MALLOC_CONF=" in instructions[preload][1]
