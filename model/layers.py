@@ -44,6 +44,10 @@ class Linear(nn.Linear):
         # see a key beside the tensors of another
         self._cast: tuple[tuple, Tensor, Tensor | None] | None = None
 
+    def extra_repr(self) -> str:
+        act = "" if self.activation is None else f", activation={self.activation}"
+        return super().extra_repr() + act
+
     def forward(self, x: Tensor) -> Tensor:
         dtype = self._fused_dtype(x)
         if dtype is None:
