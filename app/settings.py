@@ -33,7 +33,7 @@ class Settings(BaseSettings):
     compile: bool = Field(
         False,
         description="torch.compile the tile batches with weight freezing (model.Predictor "
-        "compile=True): the default model's pair about 10% faster in bf16 on CPU, after a "
+        "compile=True): the default model's pair 10-20% faster in bf16 on CPU, after a "
         "compile at load time of 10-60 s; needs a C++ compiler (not in the Docker image).",
     )
     tile_overlap: float = Field(0.7, ge=0.0, le=0.9, description="Default tile overlap.")

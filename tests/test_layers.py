@@ -287,13 +287,14 @@ def test_linear_fused_bf16_path_matches_autocast_linear(
 
 
 @pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
-def test_linear_fused_path_recasts_changed_weights(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_linear_fused_path_recasts_changed_weights() -> None:
     lin = Linear(8, 4)
     x = torch.randn(3, 8)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         lin(x)
         cached = lin._cast[1]
-        assert lin(x) is not None and lin._cast[1] is cached  # no second cast
+        lin(x)
+        assert lin._cast[1] is cached  # no second cast
         lin.weight.mul_(2)  # in place, as load_state_dict does
         got = lin(x)
     assert lin._cast[1] is not cached
@@ -340,10 +341,11 @@ def test_flop_formulas_count_the_fused_path_like_f_linear() -> None:
     blk = EncoderBlock(32, 2)
     x, rp = torch.randn(2, 6, 32), RoPE2D()(random_positions(6), 16, torch.float32)
     counts = []
-    for grad in (True, False):  # F.linear, then the fused path
-        counter = FlopCounterMode(display=False, custom_mapping=FLOP_FORMULAS)
-        with torch.set_grad_enabled(grad), counter:
+    for grad, mapping in ((True, FLOP_FORMULAS), (False, FLOP_FORMULAS), (False, {})):
+        counter = FlopCounterMode(display=False, custom_mapping=mapping)
+        with torch.set_grad_enabled(grad), counter:  # F.linear, then the fused path
             blk(x, rp)
         counts.append(counter.get_total_flops())
     linear_flops = 2 * 2 * 6 * (32 * 96 + 32 * 32 + 2 * 32 * 128)
     assert counts[0] == counts[1] and counts[0] >= linear_flops
+    assert counts[2] < counts[1]  # the fused path ran, and torch's table alone misses it
