@@ -84,6 +84,7 @@ class InferenceService:
             max_side=self.settings.max_side,
             tile_size=self.settings.tile_size,
             compile=self.settings.compile,
+            refine=self.settings.refine,
         )
         if self.settings.warmup and not self._closing.is_set():
             pair = np.random.default_rng(0).integers(0, 255, _WARMUP_SHAPE, dtype=np.uint8)
@@ -166,6 +167,7 @@ class InferenceService:
                 max_side=opts.max_side,
                 mask_ratio=opts.mask_ratio,
                 seed=opts.seed,
+                refine=opts.refine,
             )
 
     def reconstruct(

@@ -40,6 +40,11 @@ class PredictOptions(_Options):
     mask_ratio: float = Field(
         0.0, ge=0.0, le=MAX_RATIO, description="Share of left tokens masked before inference."
     )
+    refine: bool | None = Field(
+        None,
+        description="Sub-pixel refinement of the disparity by local matching at the input "
+        "resolution (server default UNITT_REFINE, off); the uncertainty stays the network's.",
+    )
 
 
 class ReconstructOptions(_Options):
@@ -53,6 +58,7 @@ class PredictQuery(BaseModel):
     tile_overlap: float | None = Field(None, ge=0.0, le=MAX_RATIO)
     mask_ratio: float | None = Field(None, ge=0.0, le=MAX_RATIO)
     seed: int | None = Field(None, ge=0, le=SEED_MAX)
+    refine: bool | None = None
 
 
 class ReconstructQuery(BaseModel):

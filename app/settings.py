@@ -37,6 +37,11 @@ class Settings(BaseSettings):
         "compile at load time of 10-60 s; needs a C++ compiler (not in the Docker image).",
     )
     tile_overlap: float = Field(0.7, ge=0.0, le=0.9, description="Default tile overlap.")
+    refine: bool = Field(
+        False,
+        description="Default for the refine option: sub-pixel refinement of the disparity by "
+        "local matching (model.refine; ~0.2 s per 741x500 pair on 2 CPU cores).",
+    )
     max_side: int | None = Field(None, ge=32, description="Default cap on the long image side.")
     tile_size: tuple[int, int] | None = Field(
         None,

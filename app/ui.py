@@ -68,6 +68,7 @@ class StereoUI:
         right: np.ndarray | None,
         mask_ratio: float,
         seed: float | None,
+        refine: bool | None = None,
     ) -> tuple[Any, ...]:
         gr = _gradio()
         if left is None or right is None:
@@ -80,7 +81,7 @@ class StereoUI:
                     f"the views have {left.shape[0] * left.shape[1]} pixels; the "
                     f"limit is {self.settings.max_pixels}: downscale them",
                 )
-            predict = PredictOptions(mask_ratio=mask_ratio, seed=int(seed or 0))
+            predict = PredictOptions(mask_ratio=mask_ratio, seed=int(seed or 0), refine=refine)
             recon = ReconstructOptions(mask_ratio=mask_ratio, seed=int(seed or 0))
             out = self.service.run_sync(
                 lambda active: self._compute(active, left, right, predict, recon)
@@ -123,9 +124,11 @@ class StereoUI:
         uncertainty = colorize_uncertainty(pred.uncertainty, u_lo, u_hi)
         masked = int(np.asarray(rec.token_mask).sum())
         mse = f"{rec.mse:.3f}" if masked and np.isfinite(rec.mse) else "n/a (nothing masked)"
+        refined = "" if pred.refined is None else f" ({pred.refined.mean():.0%} px refined)"
         timing = (
-            f"**{out['model']}** · disparity {out['predict_s'] * 1000:.0f} ms · reconstruction "
-            f"{out['reconstruct_s'] * 1000:.0f} ms · {masked} of {np.asarray(rec.token_mask).size} "
+            f"**{out['model']}** · disparity {out['predict_s'] * 1000:.0f} ms{refined} · "
+            f"reconstruction {out['reconstruct_s'] * 1000:.0f} ms · "
+            f"{masked} of {np.asarray(rec.token_mask).size} "
             f"tokens masked (ratio {out['mask_ratio']:.2f}) · masked-patch MSE {mse}"
         )
         return (
@@ -271,6 +274,12 @@ class StereoUI:
                 elem_id="mask-ratio",
             )
             seed = gr.Number(0, precision=0, minimum=0, label="Seed", elem_id="seed")
+            refine = gr.Checkbox(
+                self.settings.refine,
+                label="Sub-pixel refinement",
+                info="local matching around the network's disparity",
+                elem_id="refine",
+            )
             run = gr.Button("Run", variant="primary", elem_id="run")
         timing = gr.Markdown(elem_id="timing")
         with gr.Row():
@@ -292,7 +301,7 @@ class StereoUI:
         )
         run.click(
             self.run,
-            inputs=[left, right, mask_ratio, seed],
+            inputs=[left, right, mask_ratio, seed, refine],
             outputs=[disparity, uncertainty, masked, recon, before_after, timing, downloads],
             api_visibility="private",
             concurrency_limit=self.settings.inference_threads,

@@ -7,7 +7,9 @@ range 2, holes filled from the nearest valid neighbours on the row) on:
   2. real photographs warped by a known smooth disparity field;
   3. real stereo pairs with ground truth found offline (scikit-image's Middlebury
      Motorcycle, evaluation only).
-Then the seconds per 741x500 pair on this CPU and the model's size on disk.
+Each set also has a row for the default with sub-pixel refinement (model.refine, the
+`refine` option of the Predictor, the API and the CLI). Then the seconds per 741x500 pair on
+this CPU and the model's size on disk.
 
     python bench/default_model.py [--checkpoint PATH] [--scenes 16] [--precision fp32]
                                   [--tile-size H W]
@@ -27,28 +29,36 @@ from model import Predictor, load_model
 from model.baselines import sgbm
 from model.data.evalsets import EvalPair, real_pairs_with_gt, synthetic_pairs, warped_photo_pairs
 from model.metrics import MetricAccumulator
+from model.refine import refine_disparity
 
 KEYS = ("epe", "bad1", "bad2", "bad3")
+METHODS = ("default", "+refine", "sgbm")
 
 
 def evaluate(pairs: list[EvalPair], predictor: Predictor) -> dict[str, dict[str, float]]:
-    acc = {"default": MetricAccumulator(), "sgbm": MetricAccumulator()}
+    acc = {m: MetricAccumulator() for m in METHODS}
     for pair in pairs:
         finite = pair.disparity[np.isfinite(pair.disparity)]
         max_d = float(finite.max()) if finite.size else 64.0
         pred = predictor.predict(pair.left, pair.right).disparity
+        refined, _ = refine_disparity(pair.left, pair.right, pred, predictor.refine_config)
         acc["default"].add(pred, pair.disparity)
+        acc["+refine"].add(refined, pair.disparity)
         acc["sgbm"].add(sgbm(pair.left, pair.right, max_d), pair.disparity)
     return {k: a.aggregate("pixel") for k, a in acc.items()}
 
 
-def print_table(title: str, results: dict[str, dict[str, float]], count: int) -> bool:
+def print_table(title: str, results: dict[str, dict[str, float]], count: int
+                ) -> dict[str, bool]:
+    """The table, and for the default with and without refinement whether it beats SGBM."""
     print(f"\n{title} ({count} pairs, pixel-weighted)")
     print(f"  {'method':10}" + "".join(f"{k:>9}" for k in KEYS))
     for method, m in results.items():
         print(f"  {method:10}" + "".join(f"{m[k]:9.3f}" for k in KEYS))
-    wins = all(results["default"][k] < results["sgbm"][k] for k in ("epe", "bad2"))
-    print(f"  default beats SGBM on EPE and bad@2: {'yes' if wins else 'NO'}")
+    wins = {method: all(results[method][k] < results["sgbm"][k] for k in ("epe", "bad2"))
+            for method in METHODS[:2]}
+    for method, won in wins.items():
+        print(f"  {method} beats SGBM on EPE and bad@2: {'yes' if won else 'NO'}")
     return wins
 
 
@@ -81,8 +91,8 @@ def main() -> None:
     pair = real_pairs_with_gt() or warped_photo_pairs()
     left = cv2.resize(pair[0].left, (741, 500))
     right = cv2.resize(pair[0].right, (741, 500))
-    for precision in ("fp32", "bf16"):
-        timer = Predictor(model, device="cpu", precision=precision,
+    for precision, refine in (("fp32", False), ("bf16", False), ("bf16", True)):
+        timer = Predictor(model, device="cpu", precision=precision, refine=refine,
                           tile_overlap=args.tile_overlap, tile_size=args.tile_size)
         timer.predict(left, right)  # warm-up
         times = []
@@ -90,13 +100,16 @@ def main() -> None:
             t = time.perf_counter()
             timer.predict(left, right)
             times.append(time.perf_counter() - t)
-        print(f"\nseconds per 741x500 pair ({precision}, overlap {args.tile_overlap}, "
+        mode = precision + (" + refine" if refine else "")
+        print(f"\nseconds per 741x500 pair ({mode}, overlap {args.tile_overlap}, "
               f"{torch.get_num_threads()} threads): {min(times):.3f} "
               f"(target < 1 s: {'met' if min(times) < 1 else 'NOT met'})")
     path = meta.get("path")
     size = Path(path).stat().st_size / 1e6 if path else float("nan")
     print(f"size on disk: {size:.1f} MB ({path})")
-    print(f"beats SGBM on all evaluated sets: {'yes' if all(verdicts) else 'NO'}")
+    for method in METHODS[:2]:
+        won = all(v[method] for v in verdicts)
+        print(f"{method} beats SGBM on all evaluated sets: {'yes' if won else 'NO'}")
 
 
 if __name__ == "__main__":

@@ -4,8 +4,10 @@ from .checkpoint import build_model, load_model
 from .config import PRESETS, ModelConfig, get_preset
 from .network import StereoOutput, UniTT
 from .predictor import Prediction, Predictor, Reconstruction
+from .refine import RefineConfig, refine_disparity
 
 __all__ = [
     "PRESETS", "ModelConfig", "get_preset", "UniTT", "StereoOutput", "build_model",
-    "load_model", "Predictor", "Prediction", "Reconstruction",
+    "load_model", "Predictor", "Prediction", "Reconstruction", "RefineConfig",
+    "refine_disparity",
 ]

@@ -55,7 +55,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
             raise ValueError(f"output {out} must end in .npy, .pfm or .png")
     predictor = Predictor(load_model(args.checkpoint), device=args.device,
                           precision=args.precision, tile_overlap=args.tile_overlap,
-                          max_side=args.max_side, compile=args.compile)
+                          max_side=args.max_side, compile=args.compile, refine=args.refine)
     result = predictor.predict(read_image(args.left), read_image(args.right))
     write_array_file(args.output, result.disparity, colorize_disparity)
     if args.uncertainty:
@@ -97,6 +97,8 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"])
     p.add_argument("--tile-overlap", type=float, default=0.7)
     p.add_argument("--max-side", type=int, default=None)
+    p.add_argument("--refine", action="store_true",
+                   help="sub-pixel refinement by local matching (model.refine)")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the tiles (faster bf16 after a compile of up to a "
                         "minute; worth it for many pairs, needs a C++ compiler)")

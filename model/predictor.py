@@ -19,6 +19,7 @@ from torch import Tensor
 from .losses import bounded_log_scale, patchify, reconstruction_loss, unpatchify
 from .masking import random_token_mask
 from .network import UniTT
+from .refine import RefineConfig, refine_disparity
 from .tiling import stitch, tile_weights, tile_windows
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -38,6 +39,7 @@ class Prediction:
     disparity: np.ndarray  # (H, W) float32, px of the input images, x_right = x_left - d
     uncertainty: np.ndarray  # (H, W) float32, Laplacian scale in px
     elapsed_s: float
+    refined: np.ndarray | None = None  # (H, W) bool, pixels refinement corrected (None: off)
 
 
 @dataclass
@@ -94,6 +96,11 @@ class Predictor:
             size compiles (10-60 s), which needs a C++ compiler. Partial last batches are
             padded to the full batch so that one compiled graph serves every pair. The
             weights are frozen at that first call: build a new Predictor after changing them.
+        refine: correct the network's disparity below a pixel by local matching at the
+            input resolution (`model.refine`, about 0.2 s per 741x500 pair on 2 CPU cores).
+            It halves the default model's error on warped real photographs; the
+            uncertainty stays the network's. Off by default: the output is then UniTT's own.
+        refine_config: the refinement's search band, window and gates.
 
     On CPU the constructor stores the model's conv weights channels-last (a layout change
     only; values, names and shapes stay): oneDNN then runs the DPT head and the patch
@@ -105,7 +112,8 @@ class Predictor:
                  precision: str = "fp32", tile_overlap: float = 0.7,
                  max_side: int | None = None, tile_size: tuple[int, int] | None = None,
                  batch_size: int | None = None, max_pixels: int = MAX_PIXELS,
-                 compile: bool = False) -> None:
+                 compile: bool = False, refine: bool = False,
+                 refine_config: RefineConfig | None = None) -> None:
         if precision not in _DTYPES:
             raise ValueError(f"precision must be one of {list(_DTYPES)}, got {precision!r}")
         if device == "auto":
@@ -117,6 +125,8 @@ class Predictor:
         self.precision = precision
         self.tile_overlap = _check_overlap(tile_overlap)
         self.max_side = max_side
+        self.refine = refine
+        self.refine_config = refine_config or RefineConfig()
         self.tile_size = tuple(tile_size or model.config.crop)
         self.max_pixels = max_pixels
         p = model.config.patch_size
@@ -174,11 +184,12 @@ class Predictor:
     @torch.no_grad()  # not inference_mode: under it autocast re-casts the weights every batch
     def predict(self, left, right, *, tile_overlap: float | None = None,
                 max_side: int | None = None, mask_ratio: float = 0.0,
-                seed: int = 0) -> Prediction:
+                seed: int = 0, refine: bool | None = None) -> Prediction:
         """Disparity and uncertainty of a rectified pair (HxWx3 uint8 arrays or PIL images).
 
         mask_ratio > 0 masks that share of left tokens in every tile (seeded by `seed`),
-        as in training, to show how the outputs respond.
+        as in training, to show how the outputs respond. refine=None takes the
+        Predictor's setting.
         """
         start = time.perf_counter()
         overlap = _check_overlap(self.tile_overlap if tile_overlap is None else tile_overlap)
@@ -206,7 +217,13 @@ class Predictor:
         disparity_t, log_scale_t = torch.cat(disparity), torch.cat(log_scale)
         fields = torch.stack((disparity_t, log_scale_t.exp()), dim=1)  # (T, 2, th, tw)
         fused = stitch(fields, tile_weights(log_scale_t), windows, size)
-        return self._finish(fused, (h, w), start)
+        pred = self._finish(fused, (h, w), start)
+        if refine if refine is not None else self.refine:
+            left, right = as_rgb(left, "left image"), as_rgb(right, "right image")
+            pred.disparity, pred.refined = refine_disparity(left, right, pred.disparity,
+                                                            self.refine_config)
+            pred.elapsed_s = time.perf_counter() - start
+        return pred
 
     def _run_tiles(self, left: Tensor, right: Tensor):
         """One unmasked forward; compiled batches are padded to the full batch size."""

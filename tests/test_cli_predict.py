@@ -124,3 +124,13 @@ def test_compile_flag_compiles_the_tiles(tmp_path, pair_files, used_models, monk
     assert compiled == [{"dynamic": False, "options": {"freezing": True}}]
     np.testing.assert_allclose(np.load(out), _expected(used_models[0], *pair_files).disparity,
                                rtol=1e-5, atol=1e-6)
+
+
+def test_refine_flag_writes_the_refined_disparity(tmp_path, pair_files, used_models) -> None:
+    out = tmp_path / "disp.npy"
+    assert main(["predict", *pair_files, "-o", str(out), "--checkpoint", "random:tiny",
+                 "--device", "cpu", "--refine"]) == 0
+    refined = _expected(used_models[0], *pair_files, refine=True)
+    assert refined.refined.any()  # the test pair is textured: something was corrected
+    np.testing.assert_allclose(np.load(out), refined.disparity, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(refined.disparity, _expected(used_models[0], *pair_files).disparity)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -13,6 +14,7 @@ from torch import nn
 
 from model import build_model
 from model.config import get_preset
+from model.data.evalsets import warp_to_right
 from model.predictor import IMAGENET_MEAN, Predictor, default_batch_size
 from model.tiling import tile_offsets
 
@@ -194,6 +196,28 @@ def test_mask_ratio_in_predict_is_seeded(predictor: Predictor, stereo_pair) -> N
     c = predictor.predict(*stereo_pair, mask_ratio=0.5, seed=4).disparity
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a, plain) and not np.allclose(a, c)
+
+
+def test_refine_corrects_the_network_below_a_pixel() -> None:
+    """A network 0.6 px off on a textured pair: refinement finds the true shift."""
+    rng = np.random.default_rng(5)
+    texture = rng.integers(0, 256, (64, 140), dtype=np.uint8)
+    texture = cv2.GaussianBlur(texture, (0, 0), 1.0)
+    left = np.repeat(texture[..., None], 3, axis=2)
+    true = np.full(texture.shape, 4.6, np.float32)
+    right, _ = warp_to_right(left, true)
+    left, right = left[:, 12:], right[:, 12:]  # every left pixel has its match in view
+    predictor = Predictor(ConstantModel(4.0), device="cpu", tile_size=TILE)
+    plain = predictor.predict(left, right)
+    assert plain.refined is None and np.allclose(plain.disparity, 4.0)
+    refined = predictor.predict(left, right, refine=True)
+    assert refined.refined.shape == left.shape[:2] and refined.refined.mean() > 0.9
+    assert np.median(np.abs(refined.disparity - 4.6)) < 0.05
+    np.testing.assert_array_equal(refined.uncertainty, plain.uncertainty)
+    on_by_default = Predictor(ConstantModel(4.0), device="cpu", tile_size=TILE, refine=True)
+    np.testing.assert_array_equal(on_by_default.predict(left, right).disparity,
+                                  refined.disparity)
+    assert on_by_default.predict(left, right, refine=False).refined is None
 
 
 # ------------------------------------------------------------------ errors

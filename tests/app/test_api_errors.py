@@ -119,6 +119,7 @@ def test_pixel_bomb_header(api):
         "tile_overlap=-1",
         "seed=-3",
         "max_side=8",
+        "refine=maybe",
     ],
 )
 def test_out_of_range_query_options(api, pair_png, query):
@@ -126,7 +127,10 @@ def test_out_of_range_query_options(api, pair_png, query):
     _assert_error(api.post(f"/disparity?{query}", files=files(*pair_png)), 422, name)
 
 
-@pytest.mark.parametrize("field, value", [("mask_ratio", 2), ("tile_overlap", 0.99), ("seed", "x")])
+@pytest.mark.parametrize(
+    "field, value",
+    [("mask_ratio", 2), ("tile_overlap", 0.99), ("seed", "x"), ("refine", "sometimes")],
+)
 def test_out_of_range_body_options(api, pair_png, field, value):
     left, right = pair_png
     r = api.post("/disparity", json={"left": b64(left), "right": b64(right), field: value})

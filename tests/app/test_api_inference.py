@@ -59,6 +59,26 @@ def test_options_as_form_fields(api, pair_png):
     assert r.status_code == 200, r.text
 
 
+def test_refine_option(api, pair_png):
+    """refine=true (query, form field or JSON) answers with the refined disparity."""
+    predictor = api.app.state.service.active.predictor
+    left, right = make_pair()
+    plain = predictor.predict(left, right).disparity
+    expected = predictor.predict(left, right, refine=True).disparity
+    assert not np.allclose(plain, expected)  # the pair is textured: refinement changes it
+    answers = [
+        api.post("/disparity?refine=true", files=files(*pair_png)),
+        api.post("/disparity", files=files(*pair_png), data={"refine": "true"}),
+        api.post("/disparity", json={"left": b64(pair_png[0]), "right": b64(pair_png[1]),
+                                     "refine": True}),
+    ]
+    for r in answers:
+        assert r.status_code == 200, r.text
+        np.testing.assert_allclose(npy(r.json()["disparity"]), expected, rtol=1e-5, atol=1e-5)
+    r = api.post("/disparity?refine=false", files=files(*pair_png))
+    np.testing.assert_allclose(npy(r.json()["disparity"]), plain, rtol=1e-5, atol=1e-5)
+
+
 def test_disparity_png16(api, pair_png):
     r = api.post("/disparity?format=png16", files=files(*pair_png))
     assert r.status_code == 200

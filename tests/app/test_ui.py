@@ -65,6 +65,12 @@ def test_run_callback(ui_client):
     )
     d = np.load(next(p for p in downloads if p.endswith("disparity.npy")))
     assert d.shape == (64, 128) and d.dtype == np.float32
+    assert "refined" not in timing  # the server default: off
+    *_, timing, downloads = ui.run(left, right, 0.0, 0, True)
+    assert "px refined" in timing
+    refined = np.load(next(p for p in downloads if p.endswith("disparity.npy")))
+    expected = ui_client.app.state.service.active.predictor.predict(left, right, refine=True)
+    np.testing.assert_allclose(refined, expected.disparity, rtol=1e-5, atol=1e-5)
 
 
 def test_run_callback_errors_are_readable(ui_client):
