@@ -12,7 +12,7 @@ Each set also has a row for the default with sub-pixel refinement (model.refine,
 this CPU and the model's size on disk.
 
     python bench/default_model.py [--checkpoint PATH] [--scenes 16] [--precision fp32]
-                                  [--tile-size H W]
+                                  [--tile-size H W] [--pad-rows N]
 """
 
 from __future__ import annotations
@@ -70,14 +70,18 @@ def main() -> None:
     parser.add_argument("--tile-overlap", type=float, default=0.7)
     parser.add_argument("--tile-size", type=int, nargs=2, default=None, metavar=("H", "W"),
                         help="inference tile (default: the model's training crop)")
+    parser.add_argument("--pad-rows", type=int, default=None,
+                        help="rows mirrored above and below (default: the Predictor's, 16)")
     args = parser.parse_args()
+    tiling = dict(tile_overlap=args.tile_overlap, tile_size=args.tile_size,
+                  pad_rows=args.pad_rows)
 
     model = load_model(args.checkpoint)
-    predictor = Predictor(model, device="cpu", precision=args.precision,
-                          tile_overlap=args.tile_overlap, tile_size=args.tile_size)
+    predictor = Predictor(model, device="cpu", precision=args.precision, **tiling)
     meta = model.metadata
     print(f"model: preset {meta['preset']}, {meta['params'] / 1e6:.2f}M params, "
-          f"{meta.get('provenance', '')}; tiles {predictor.tile_size}")
+          f"{meta.get('provenance', '')}; tiles {predictor.tile_size}, "
+          f"{predictor.pad_rows} rows mirrored above and below")
     verdicts = []
     sets = [("held-out synthetic scenes", synthetic_pairs(args.scenes, 384, 768, start=10_000)),
             ("real photographs, known smooth disparity", warped_photo_pairs()),
@@ -92,8 +96,7 @@ def main() -> None:
     left = cv2.resize(pair[0].left, (741, 500))
     right = cv2.resize(pair[0].right, (741, 500))
     for precision, refine in (("fp32", False), ("bf16", False), ("bf16", True)):
-        timer = Predictor(model, device="cpu", precision=precision, refine=refine,
-                          tile_overlap=args.tile_overlap, tile_size=args.tile_size)
+        timer = Predictor(model, device="cpu", precision=precision, refine=refine, **tiling)
         timer.predict(left, right)  # warm-up
         times = []
         for _ in range(3):

@@ -101,6 +101,13 @@ class Predictor:
             It halves the default model's error on warped real photographs; the
             uncertainty stays the network's. Off by default: the output is then UniTT's own.
         refine_config: the refinement's search band, window and gates.
+        pad_rows: rows mirrored above and below the image before tiling (None: one patch,
+            16 px). Epipolar rows stay rows, so the mirror is a valid stereo continuation,
+            and the image's top and bottom rows no longer sit on a tile's edge, where the
+            network has no context. On held-out scenes and warped texture photos this cut
+            the default model's EPE by 3 to 7% (bench/default_model.py prints the result).
+            Small images are upscaled to a tile's height less the padding, so they still
+            take one tile row. Columns are not padded: a mirror there reverses disparity.
 
     On CPU the constructor stores the model's conv weights channels-last (a layout change
     only; values, names and shapes stay): oneDNN then runs the DPT head and the patch
@@ -113,7 +120,7 @@ class Predictor:
                  max_side: int | None = None, tile_size: tuple[int, int] | None = None,
                  batch_size: int | None = None, max_pixels: int = MAX_PIXELS,
                  compile: bool = False, refine: bool = False,
-                 refine_config: RefineConfig | None = None) -> None:
+                 refine_config: RefineConfig | None = None, pad_rows: int | None = None) -> None:
         if precision not in _DTYPES:
             raise ValueError(f"precision must be one of {list(_DTYPES)}, got {precision!r}")
         if device == "auto":
@@ -138,6 +145,10 @@ class Predictor:
         self._std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1)
         if any(s % (2 * p) for s in self.tile_size):
             raise ValueError(f"tile size {self.tile_size} must be a multiple of {2 * p}")
+        self.pad_rows = p if pad_rows is None else pad_rows
+        if not 0 <= self.pad_rows <= self.tile_size[0] // 4:
+            raise ValueError(f"pad_rows must be 0 to a quarter of the tile height "
+                             f"({self.tile_size[0] // 4}), got {pad_rows}")
         self.compiled = compile
         self._tiles = self.model
         if compile:
@@ -174,9 +185,11 @@ class Predictor:
         return (t - self._mean) / self._std
 
     def _working_size(self, h: int, w: int, max_side: int | None) -> tuple[int, int]:
-        """Size to run at: downscaled to max_side, then upscaled to at least one tile."""
+        """Size to run at: downscaled to max_side, then upscaled to at least one tile
+        (less the rows padded above and below)."""
         scale = min(1.0, max_side / max(h, w)) if max_side else 1.0
         th, tw = self.tile_size
+        th -= 2 * self.pad_rows
         scale = max(scale, th / h, tw / w)  # smaller than a tile: upscale
         return max(th, round(h * scale)), max(tw, round(w * scale))
 
@@ -196,8 +209,11 @@ class Predictor:
         left_t, right_t = self._to_tensors(left, right)
         h, w = left_t.shape[-2:]
         size = self._working_size(h, w, max_side or self.max_side)
-        left_t, right_t = (self._normalise(resize(t, size)) for t in (left_t, right_t))
-        windows = tile_windows(*size, self.tile_size, overlap)
+        pad = self.pad_rows
+        left_t, right_t = (F.pad(self._normalise(resize(t, size)), (0, 0, pad, pad),
+                                 mode="reflect") for t in (left_t, right_t))
+        padded = (size[0] + 2 * pad, size[1])
+        windows = tile_windows(*padded, self.tile_size, overlap)
         generator = torch.Generator().manual_seed(seed)
         disparity, log_scale = [], []
         th, tw = self.tile_size
@@ -216,8 +232,8 @@ class Predictor:
                 log_scale.append(bounded_log_scale(out.confidence[:len(batch)].float()))
         disparity_t, log_scale_t = torch.cat(disparity), torch.cat(log_scale)
         fields = torch.stack((disparity_t, log_scale_t.exp()), dim=1)  # (T, 2, th, tw)
-        fused = stitch(fields, tile_weights(log_scale_t), windows, size)
-        pred = self._finish(fused, (h, w), start)
+        fused = stitch(fields, tile_weights(log_scale_t), windows, padded)
+        pred = self._finish(fused[:, pad:pad + size[0]], (h, w), start)
         if refine if refine is not None else self.refine:
             left, right = as_rgb(left, "left image"), as_rgb(right, "right image")
             pred.disparity, pred.refined = refine_disparity(left, right, pred.disparity,

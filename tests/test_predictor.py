@@ -60,7 +60,7 @@ def predictor(tiny_model) -> Predictor:
 def test_small_images_are_upscaled_and_disparity_scaled_back(size: tuple[int, int]) -> None:
     h, w = size
     stub = ConstantModel(12.0)
-    pred = Predictor(stub, device="cpu").predict(*_pair(h, w))
+    pred = Predictor(stub, device="cpu", pad_rows=0).predict(*_pair(h, w))
     upscale = max(TILE[0] / h, TILE[1] / w)  # aspect kept, at least one tile in both axes
     assert pred.disparity.shape == pred.uncertainty.shape == size
     assert pred.disparity.dtype == np.float32
@@ -72,12 +72,49 @@ def test_small_images_are_upscaled_and_disparity_scaled_back(size: tuple[int, in
 
 def test_large_images_are_tiled_at_native_scale() -> None:
     stub = ConstantModel(7.5)
-    pred = Predictor(stub, device="cpu", tile_overlap=0.7, batch_size=3).predict(*_pair(100, 300))
+    pred = Predictor(stub, device="cpu", tile_overlap=0.7, batch_size=3,
+                     pad_rows=0).predict(*_pair(100, 300))
     assert pred.disparity.shape == (100, 300)
     np.testing.assert_allclose(pred.disparity, 7.5, rtol=1e-6)
     n_tiles = len(tile_offsets(100, TILE[0], 0.7)) * len(tile_offsets(300, TILE[1], 0.7))
     assert n_tiles == 3 * 6  # 1 + ceil(36 / 19.2), 1 + ceil(172 / 38.4)
     assert sum(s[0] for s in stub.seen) == n_tiles and max(s[0] for s in stub.seen) <= 3
+
+
+class RecordingModel(ConstantModel):
+    """A ConstantModel that keeps the tiles it was given."""
+
+    def __init__(self, value: float) -> None:
+        super().__init__(value)
+        self.tiles: list[torch.Tensor] = []
+
+    def forward(self, left, right, mask=None):
+        self.tiles.append(left.clone())
+        return super().forward(left, right, mask)
+
+
+def test_rows_are_mirrored_above_and_below_before_tiling() -> None:
+    stub = RecordingModel(6.0)
+    predictor = Predictor(stub, device="cpu", tile_overlap=0.5, batch_size=100)
+    assert predictor.pad_rows == 16  # one patch by default
+    left, right = _pair(100, 128)
+    pred = predictor.predict(left, right)
+    assert pred.disparity.shape == (100, 128)
+    np.testing.assert_allclose(pred.disparity, 6.0, rtol=1e-6)
+    (tiles,) = stub.tiles  # (tiles, 3, 64, 128) over 100 + 2 * 16 rows
+    assert len(tiles) == len(tile_offsets(132, TILE[0], 0.5))
+    image = (torch.from_numpy(left).permute(2, 0, 1).float() / 255 - predictor._mean[0].cpu()
+             ) / predictor._std[0].cpu()
+    top, bottom = tiles[0], tiles[-1]
+    torch.testing.assert_close(top[:, 16:], image[:, :48])  # the image starts 16 rows down
+    torch.testing.assert_close(top[:, :16], image[:, 1:17].flip(1))  # mirrored about row 0
+    torch.testing.assert_close(bottom[:, -16:], image[:, -17:-1].flip(1))  # and about the last
+
+
+@pytest.mark.parametrize("rows", [-1, 17])
+def test_pad_rows_is_bounded(rows: int) -> None:
+    with pytest.raises(ValueError, match="pad_rows must be 0 to a quarter of the tile height"):
+        Predictor(ConstantModel(1.0), device="cpu", pad_rows=rows)
 
 
 @pytest.mark.parametrize("tile, batch", [((64, 128), 64), ((192, 384), 7), ((352, 704), 2)])
@@ -142,9 +179,9 @@ def test_batch_size_must_be_positive(batch: int) -> None:
 def test_max_side_downscales_and_scales_disparity_up(where: str) -> None:
     stub = ConstantModel(5.0)
     if where == "constructor":
-        pred = Predictor(stub, device="cpu", max_side=128).predict(*_pair(128, 256))
+        pred = Predictor(stub, device="cpu", max_side=128, pad_rows=0).predict(*_pair(128, 256))
     else:
-        pred = Predictor(stub, device="cpu").predict(*_pair(128, 256), max_side=128)
+        pred = Predictor(stub, device="cpu", pad_rows=0).predict(*_pair(128, 256), max_side=128)
     assert stub.seen == [(1, 3, *TILE)]  # 256 -> 128: exactly one tile
     assert pred.disparity.shape == (128, 256)
     np.testing.assert_allclose(pred.disparity, 10.0, rtol=1e-6)
