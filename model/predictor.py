@@ -104,10 +104,11 @@ class Predictor:
         pad_rows: rows mirrored above and below the image before tiling (None: one patch,
             16 px). Epipolar rows stay rows, so the mirror is a valid stereo continuation,
             and the image's top and bottom rows no longer sit on a tile's edge, where the
-            network has no context. On held-out scenes and warped texture photos this cut
-            the default model's EPE by 3 to 7% (bench/default_model.py prints the result).
-            Small images are upscaled to a tile's height less the padding, so they still
-            take one tile row. Columns are not padded: a mirror there reverses disparity.
+            network has no context. It cut the default model's EPE from 2.03 to 1.88 px on
+            6 synthetic scenes and bad@2 from 0.86 to 0.78% on warped texture crops, both
+            outside training and the benchmark (bench/default_model.py --pad-rows 0 compares).
+            Images smaller than a tile are upscaled to at least its width and its height
+            less the padding. Columns are not padded: a mirror there reverses disparity.
 
     On CPU the constructor stores the model's conv weights channels-last (a layout change
     only; values, names and shapes stay): oneDNN then runs the DPT head and the patch
