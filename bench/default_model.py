@@ -70,8 +70,8 @@ def main() -> None:
     parser.add_argument("--tile-overlap", type=float, default=0.7)
     parser.add_argument("--tile-size", type=int, nargs=2, default=None, metavar=("H", "W"),
                         help="inference tile (default: the model's training crop)")
-    parser.add_argument("--pad-rows", type=int, default=None,
-                        help="rows mirrored above and below (default: the Predictor's, 16)")
+    parser.add_argument("--pad-rows", type=int, default=0,
+                        help="rows mirrored above and below before tiling (default 0)")
     args = parser.parse_args()
     tiling = dict(tile_overlap=args.tile_overlap, tile_size=args.tile_size,
                   pad_rows=args.pad_rows)

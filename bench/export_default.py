@@ -33,9 +33,7 @@ from model.metrics import MetricAccumulator
 
 
 def held_out_epe(model, scenes: int) -> float:
-    # no row padding, as for the stages exported before it existed: the figure stays
-    # comparable from stage to stage
-    predictor = Predictor(model, device="cpu", precision="fp32", pad_rows=0)
+    predictor = Predictor(model, device="cpu", precision="fp32")
     acc = MetricAccumulator()
     for pair in synthetic_pairs(scenes, start=30_000):
         acc.add(predictor.predict(pair.left, pair.right).disparity, pair.disparity)

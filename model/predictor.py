@@ -101,14 +101,15 @@ class Predictor:
             It halves the default model's error on warped real photographs; the
             uncertainty stays the network's. Off by default: the output is then UniTT's own.
         refine_config: the refinement's search band, window and gates.
-        pad_rows: rows mirrored above and below the image before tiling (None: one patch,
-            16 px). Epipolar rows stay rows, so the mirror is a valid stereo continuation,
+        pad_rows: rows mirrored above and below the image before tiling (0: off, 16 is one
+            patch). Epipolar rows stay rows, so the mirror is a valid stereo continuation,
             and the image's top and bottom rows no longer sit on a tile's edge, where the
-            network has no context. It cut the default model's EPE from 2.03 to 1.88 px on
-            6 synthetic scenes and bad@2 from 0.86 to 0.78% on warped texture crops, both
-            outside training and the benchmark (bench/default_model.py --pad-rows 0 compares).
-            Images smaller than a tile are upscaled to at least its width and its height
-            less the padding. Columns are not padded: a mirror there reverses disparity.
+            network has no context. With 16 rows the default model's EPE fell by 5% on
+            held-out synthetic scenes (3.51 -> 3.34 px), but bad@2 rose on both real sets
+            (warped photos 0.88 -> 0.98%, Motorcycle 22.98 -> 24.05%; `bench/default_model.py
+            --pad-rows 16`), so it is off by default. Images smaller than a tile are
+            upscaled to at least its width and its height less the padding. Columns are
+            not padded: a mirror there reverses disparity.
 
     On CPU the constructor stores the model's conv weights channels-last (a layout change
     only; values, names and shapes stay): oneDNN then runs the DPT head and the patch
@@ -121,7 +122,7 @@ class Predictor:
                  max_side: int | None = None, tile_size: tuple[int, int] | None = None,
                  batch_size: int | None = None, max_pixels: int = MAX_PIXELS,
                  compile: bool = False, refine: bool = False,
-                 refine_config: RefineConfig | None = None, pad_rows: int | None = None) -> None:
+                 refine_config: RefineConfig | None = None, pad_rows: int = 0) -> None:
         if precision not in _DTYPES:
             raise ValueError(f"precision must be one of {list(_DTYPES)}, got {precision!r}")
         if device == "auto":
@@ -146,7 +147,7 @@ class Predictor:
         self._std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1)
         if any(s % (2 * p) for s in self.tile_size):
             raise ValueError(f"tile size {self.tile_size} must be a multiple of {2 * p}")
-        self.pad_rows = p if pad_rows is None else pad_rows
+        self.pad_rows = pad_rows
         if not 0 <= self.pad_rows <= self.tile_size[0] // 4:
             raise ValueError(f"pad_rows must be 0 to a quarter of the tile height "
                              f"({self.tile_size[0] // 4}), got {pad_rows}")

@@ -60,7 +60,7 @@ def predictor(tiny_model) -> Predictor:
 def test_small_images_are_upscaled_and_disparity_scaled_back(size: tuple[int, int]) -> None:
     h, w = size
     stub = ConstantModel(12.0)
-    pred = Predictor(stub, device="cpu", pad_rows=0).predict(*_pair(h, w))
+    pred = Predictor(stub, device="cpu").predict(*_pair(h, w))
     upscale = max(TILE[0] / h, TILE[1] / w)  # aspect kept, at least one tile in both axes
     assert pred.disparity.shape == pred.uncertainty.shape == size
     assert pred.disparity.dtype == np.float32
@@ -72,8 +72,7 @@ def test_small_images_are_upscaled_and_disparity_scaled_back(size: tuple[int, in
 
 def test_large_images_are_tiled_at_native_scale() -> None:
     stub = ConstantModel(7.5)
-    pred = Predictor(stub, device="cpu", tile_overlap=0.7, batch_size=3,
-                     pad_rows=0).predict(*_pair(100, 300))
+    pred = Predictor(stub, device="cpu", tile_overlap=0.7, batch_size=3).predict(*_pair(100, 300))
     assert pred.disparity.shape == (100, 300)
     np.testing.assert_allclose(pred.disparity, 7.5, rtol=1e-6)
     n_tiles = len(tile_offsets(100, TILE[0], 0.7)) * len(tile_offsets(300, TILE[1], 0.7))
@@ -95,8 +94,8 @@ class RecordingModel(ConstantModel):
 
 def test_rows_are_mirrored_above_and_below_before_tiling() -> None:
     stub = RecordingModel(6.0)
-    predictor = Predictor(stub, device="cpu", tile_overlap=0.5, batch_size=100)
-    assert predictor.pad_rows == 16  # one patch by default
+    assert Predictor(stub, device="cpu").pad_rows == 0  # off by default
+    predictor = Predictor(stub, device="cpu", tile_overlap=0.5, batch_size=100, pad_rows=16)
     left, right = _pair(100, 128)
     pred = predictor.predict(left, right)
     assert pred.disparity.shape == (100, 128)
@@ -179,9 +178,9 @@ def test_batch_size_must_be_positive(batch: int) -> None:
 def test_max_side_downscales_and_scales_disparity_up(where: str) -> None:
     stub = ConstantModel(5.0)
     if where == "constructor":
-        pred = Predictor(stub, device="cpu", max_side=128, pad_rows=0).predict(*_pair(128, 256))
+        pred = Predictor(stub, device="cpu", max_side=128).predict(*_pair(128, 256))
     else:
-        pred = Predictor(stub, device="cpu", pad_rows=0).predict(*_pair(128, 256), max_side=128)
+        pred = Predictor(stub, device="cpu").predict(*_pair(128, 256), max_side=128)
     assert stub.seen == [(1, 3, *TILE)]  # 256 -> 128: exactly one tile
     assert pred.disparity.shape == (128, 256)
     np.testing.assert_allclose(pred.disparity, 10.0, rtol=1e-6)
