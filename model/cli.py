@@ -212,7 +212,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     dataset = open_dataset(args.dataset, args.root)
     model = load_model(args.checkpoint)
     predictor = Predictor(model, device=args.device, precision=args.precision,
-                          tile_overlap=args.tile_overlap, max_side=args.max_side)
+                          tile_overlap=args.tile_overlap, max_side=args.max_side,
+                          refine=args.refine)
+
     def bar(items):
         return tqdm(items, total=len(dataset), desc=args.dataset, unit="pair", disable=None)
 
@@ -225,7 +227,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     def classical(left, right):
         return sgbm(left, right, args.sgbm_max_disparity)
 
-    results = [evaluate_method(f"unitt ({model.config.name})", unitt, samples(), bar)]
+    name = f"unitt ({model.config.name})" + (" +refine" if args.refine else "")
+    results = [evaluate_method(name, unitt, samples(), bar)]
     if args.baseline == "sgbm":
         results.append(evaluate_method("sgbm", classical, samples(), bar))
     header = (f"`unitt eval --dataset {args.dataset}` on {len(dataset)} pairs from {args.root}; "
@@ -254,6 +257,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", help="write per-image rows and aggregates here")
     p.add_argument("--markdown", help="write the tables here")
     p.add_argument("--baseline", choices=["sgbm"], help="add OpenCV SGBM as a reference row")
+    p.add_argument("--refine", action="store_true",
+                   help="sub-pixel refinement of the disparity (model.refine)")
     p.add_argument("--sgbm-max-disparity", type=float, default=256.0)
     p.add_argument("--max-side", type=int, default=None)
     p.add_argument("--tile-overlap", type=float, default=0.7)

@@ -69,3 +69,25 @@ def test_eval_wrong_layout_says_expected_and_found(tmp_path, capsys):
     assert cli_main(["eval", "--dataset", "middlebury", "--root", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "im0.png" in err and "junk" in err
+
+
+def test_eval_refine_runs_the_refinement(middlebury, tmp_path, tiny_model, monkeypatch):
+    import model.predictor as predictor_mod
+    from model.checkpoint import save_checkpoint
+
+    calls = []
+    original = predictor_mod.refine_disparity
+
+    def spy(left, right, disparity, config):
+        calls.append(disparity.shape)
+        return original(left, right, disparity, config)
+
+    monkeypatch.setattr(predictor_mod, "refine_disparity", spy)
+    ckpt = str(save_checkpoint(tiny_model, tmp_path / "tiny.safetensors", provenance="test",
+                               licence="MIT"))
+    out_json = tmp_path / "eval.json"
+    assert cli_main(["eval", "--dataset", "middlebury", "--root", str(middlebury),
+                     "--checkpoint", ckpt, "--json", str(out_json), "--refine"]) == 0
+    (row,) = json.loads(out_json.read_text())
+    assert row["method"] == "unitt (tiny) +refine"
+    assert calls == [(64, 160)] * len(row["per_image"]) and len(calls) == 2
