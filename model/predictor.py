@@ -97,7 +97,7 @@ class Predictor:
             padded to the full batch so that one compiled graph serves every pair. The
             weights are frozen at that first call: build a new Predictor after changing them.
         refine: correct the network's disparity below a pixel by local matching at the
-            input resolution (`model.refine`, about 0.15 s per 741x500 pair on 2 CPU cores).
+            input resolution (`model.refine`, about 0.2-0.3 s per 741x500 pair on 2 cores).
             It halves the default model's error on warped real photographs; the
             uncertainty stays the network's. Off by default: the output is then UniTT's own.
         refine_config: the refinement's search band, window and gates.

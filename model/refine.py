@@ -17,10 +17,13 @@ keeps the network's answer as a prior and only corrects it locally:
    uniqueness ratio), the left window has contrast (grey std >= `min_contrast`) and the
    match lies inside the right image. Elsewhere the network's disparity is kept.
 
-Corrections are bounded by `radius`, so gross errors of the network are neither made nor
-fixed here. The uncertainty output stays the network's own. The defaults were chosen on
-warped texture photographs of the training set and on synthetic scenes outside both the
-training and the benchmark seeds (bench/default_model.py prints the effect on its sets).
+Corrections are bounded by `radius`: errors of the network beyond it are neither fixed
+nor made worse by more than that. The uncertainty output stays the network's own. The
+defaults (+-8 px in 1 px steps, a 15 px window; 17 candidates, about 0.2-0.3 s per
+741x500 pair on 2 cores) were chosen on warped texture photographs of the training set
+and on synthetic scenes outside both the training and the benchmark seeds; +-3 px in
+0.5 px steps with an 11 px window did less there. bench/default_model.py prints the
+effect on its sets.
 """
 
 from __future__ import annotations
@@ -36,9 +39,9 @@ BAND_ROWS = 128
 
 @dataclass(frozen=True)
 class RefineConfig:
-    radius: float = 3.0  # px searched either side of the network's disparity
-    step: float = 0.5  # px between candidate offsets
-    window: int = 11  # odd box side for ZNCC, px
+    radius: float = 8.0  # px searched either side of the network's disparity
+    step: float = 1.0  # px between candidate offsets
+    window: int = 15  # odd box side for ZNCC, px
     min_score: float = 0.5  # ZNCC of the best offset
     uniqueness: float = 0.1  # (1 - ZNCC) margin over offsets more than one step away
     min_contrast: float = 0.01  # grey std (0-1 scale) of the left window

@@ -79,7 +79,7 @@ def test_grey_inputs_match_rgb(smooth_pair):
 @pytest.mark.parametrize("kwargs, message", [
     (dict(window=10), "odd number"),
     (dict(window=1), "odd number"),
-    (dict(step=4.0), "step <= radius"),
+    (dict(step=9.0), "step <= radius"),
     (dict(radius=0.0), "step <= radius"),
     (dict(min_score=1.5), "ZNCC"),
     (dict(uniqueness=1.0), "uniqueness"),
