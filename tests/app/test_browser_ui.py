@@ -72,6 +72,9 @@ def test_ui_runs_a_pair(server):
         slider = page.locator("#mask-ratio input[type=range]")
         slider.fill("0.5")
         assert float(slider.input_value()) == pytest.approx(0.5)
+        refine = page.locator("#refine input[type=checkbox]")
+        assert not refine.is_checked()  # the server default: off
+        refine.check()
         page.locator("#run").click()
         for elem in ("disparity", "uncertainty", "masked", "reconstruction"):
             page.locator(f"#{elem} img").wait_for(timeout=120_000)
@@ -82,7 +85,7 @@ def test_ui_runs_a_pair(server):
         disparity_label = page.locator("#disparity").inner_text()
         page.screenshot(path=str(SCREENSHOT_DIR / "unitt-ui.png"), full_page=True)
         browser.close()
-    assert "ratio 0.50" in timing, timing
+    assert "ratio 0.50" in timing and "px refined" in timing, timing
     assert "px" in disparity_label
     assert outside == [], f"the UI fetched from outside the server: {outside}"
 
