@@ -104,16 +104,24 @@ def _refine_band(L: np.ndarray, R: np.ndarray, d0: np.ndarray, row0: int,
         return cv2.boxFilter(a, -1, size, borderType=cv2.BORDER_REFLECT)
 
     xs = np.broadcast_to(np.arange(w, dtype=np.float32), (rows, w))
-    ys = np.broadcast_to(np.arange(row0, row0 + rows, dtype=np.float32)[:, None], (rows, w))
+    ys = np.repeat(np.arange(row0, row0 + rows, dtype=np.float32)[:, None], w, axis=1)
+    base = xs - d0  # where the network's own disparity lands in the right view
     mean_l = box(L)
     var_l = np.maximum(box(L * L) - mean_l * mean_l, 0.0)
     offsets = cfg.offsets
     scores = np.empty((len(offsets), rows, w), dtype=np.float32)
-    for i, k in enumerate(offsets):
-        shifted = cv2.remap(R, xs - d0 - k, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    for i, k in enumerate(offsets):  # in place: the loop is most of the time
+        shifted = cv2.remap(R, base - k, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
         mean_r = box(shifted)
-        var_r = np.maximum(box(shifted * shifted) - mean_r * mean_r, 0.0)
-        scores[i] = (box(L * shifted) - mean_l * mean_r) / np.sqrt(var_l * var_r + 1e-8)
+        cov = box(L * shifted)
+        cov -= mean_l * mean_r
+        norm = box(shifted * shifted)
+        norm -= mean_r * mean_r
+        np.maximum(norm, 0.0, out=norm)
+        norm *= var_l
+        norm += 1e-8
+        np.sqrt(norm, out=norm)
+        np.divide(cov, norm, out=scores[i])
 
     best = scores.argmax(axis=0)
     centre = np.clip(best, 1, len(offsets) - 2)
@@ -124,8 +132,10 @@ def _refine_band(L: np.ndarray, R: np.ndarray, d0: np.ndarray, row0: int,
     delta = np.where(peaked, 0.5 * (s_minus - s_plus) / np.where(peaked, curvature, -1.0), 0.0)
     refined = d0 + offsets[centre] + np.clip(delta, -0.5, 0.5) * cfg.step
 
-    far = np.abs(np.arange(len(offsets))[:, None, None] - best[None]) > 1
-    runner_up = np.where(far, scores, -1.0).max(axis=0)
+    for j in (-1, 0, 1):  # the best offset and its neighbours out: the runner-up is the rest
+        near = np.clip(best + j, 0, len(offsets) - 1)[None]
+        np.put_along_axis(scores, near, -1.0, axis=0)
+    runner_up = scores.max(axis=0)
     accepted = ((best > 0) & (best < len(offsets) - 1) & peaked
                 & (s_best >= cfg.min_score)
                 & ((1.0 - runner_up) * (1.0 - cfg.uniqueness) > 1.0 - s_best)
