@@ -41,6 +41,7 @@ def evaluate(pairs: list[EvalPair], predictor: Predictor) -> dict[str, dict[str,
         finite = pair.disparity[np.isfinite(pair.disparity)]
         max_d = float(finite.max()) if finite.size else 64.0
         pred = predictor.predict(pair.left, pair.right).disparity
+        # as Predictor.predict(refine=True) does, on the same prediction: one network run
         refined, _ = refine_disparity(pair.left, pair.right, pred, predictor.refine_config)
         acc["default"].add(pred, pair.disparity)
         acc["+refine"].add(refined, pair.disparity)

@@ -208,12 +208,16 @@ class Predictor:
         """
         start = time.perf_counter()
         overlap = _check_overlap(self.tile_overlap if tile_overlap is None else tile_overlap)
+        refine = self.refine if refine is None else refine
+        left, right = as_rgb(left, "left image"), as_rgb(right, "right image")  # once
         left_t, right_t = self._to_tensors(left, right)
         h, w = left_t.shape[-2:]
         size = self._working_size(h, w, max_side or self.max_side)
+        left_t, right_t = (self._normalise(resize(t, size)) for t in (left_t, right_t))
         pad = self.pad_rows
-        left_t, right_t = (F.pad(self._normalise(resize(t, size)), (0, 0, pad, pad),
-                                 mode="reflect") for t in (left_t, right_t))
+        if pad:
+            left_t, right_t = (F.pad(t, (0, 0, pad, pad), mode="reflect")
+                               for t in (left_t, right_t))
         padded = (size[0] + 2 * pad, size[1])
         windows = tile_windows(*padded, self.tile_size, overlap)
         generator = torch.Generator().manual_seed(seed)
@@ -236,8 +240,7 @@ class Predictor:
         fields = torch.stack((disparity_t, log_scale_t.exp()), dim=1)  # (T, 2, th, tw)
         fused = stitch(fields, tile_weights(log_scale_t), windows, padded)
         pred = self._finish(fused[:, pad:pad + size[0]], (h, w), start)
-        if refine if refine is not None else self.refine:
-            left, right = as_rgb(left, "left image"), as_rgb(right, "right image")
+        if refine:
             pred.disparity, pred.refined = refine_disparity(left, right, pred.disparity,
                                                             self.refine_config)
             pred.elapsed_s = time.perf_counter() - start
