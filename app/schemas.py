@@ -42,7 +42,7 @@ class PredictOptions(_Options):
     )
     refine: bool | None = Field(
         None,
-        description="Sub-pixel refinement of the disparity by local matching at the input "
+        description="Refine the disparity by edge-aware local matching at the input "
         "resolution (server default UNITT_REFINE, off); the uncertainty stays the network's.",
     )
 

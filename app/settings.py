@@ -39,8 +39,8 @@ class Settings(BaseSettings):
     tile_overlap: float = Field(0.7, ge=0.0, le=0.9, description="Default tile overlap.")
     refine: bool = Field(
         False,
-        description="Default for the refine option: sub-pixel refinement of the disparity by "
-        "local matching (model.refine; ~0.2-0.3 s per 741x500 pair on 2 CPU cores).",
+        description="Default for the refine option: refine the disparity by edge-aware "
+        "local matching (model.refine; ~0.3 s per 741x500 pair on 2 CPU cores).",
     )
     max_side: int | None = Field(None, ge=32, description="Default cap on the long image side.")
     tile_size: tuple[int, int] | None = Field(

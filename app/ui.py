@@ -276,8 +276,8 @@ class StereoUI:
             seed = gr.Number(0, precision=0, minimum=0, label="Seed", elem_id="seed")
             refine = gr.Checkbox(
                 self.settings.refine,
-                label="Sub-pixel refinement",
-                info="local matching around the network's disparity",
+                label="Refinement",
+                info="edge-aware local matching around the network's disparity",
                 elem_id="refine",
             )
             run = gr.Button("Run", variant="primary", elem_id="run")

@@ -7,7 +7,7 @@ range 2, holes filled from the nearest valid neighbours on the row) on:
   2. real photographs warped by a known smooth disparity field;
   3. real stereo pairs with ground truth found offline (scikit-image's Middlebury
      Motorcycle, evaluation only).
-Each set also has a row for the default with sub-pixel refinement (model.refine, the
+Each set also has a row for the default with refinement (model.refine, the
 `refine` option of the Predictor, the API and the CLI). Then the seconds per 741x500 pair on
 this CPU and the model's size on disk.
 

@@ -98,7 +98,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tile-overlap", type=float, default=0.7)
     p.add_argument("--max-side", type=int, default=None)
     p.add_argument("--refine", action="store_true",
-                   help="sub-pixel refinement by local matching (model.refine)")
+                   help="refine the disparity by edge-aware local matching (model.refine)")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the tiles (faster bf16 after a compile of up to a "
                         "minute; worth it for many pairs, needs a C++ compiler)")
@@ -258,7 +258,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--markdown", help="write the tables here")
     p.add_argument("--baseline", choices=["sgbm"], help="add OpenCV SGBM as a reference row")
     p.add_argument("--refine", action="store_true",
-                   help="sub-pixel refinement of the disparity (model.refine)")
+                   help="refine the disparity by edge-aware local matching (model.refine)")
     p.add_argument("--sgbm-max-disparity", type=float, default=256.0)
     p.add_argument("--max-side", type=int, default=None)
     p.add_argument("--tile-overlap", type=float, default=0.7)

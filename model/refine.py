@@ -1,50 +1,67 @@
-"""Sub-pixel refinement of a predicted disparity by local matching at full resolution.
+"""Refinement of a predicted disparity by edge-aware local matching at full resolution.
 
 The network reads 16x16 patches and its DPT head upsamples their features, so a small
-model's disparity is right to a pixel or two but loose below that: on real photographs the
-embedded default's median error is two to four times a classical matcher's. Refinement
-keeps the network's answer as a prior and only corrects it locally:
+model's disparity is right to a pixel or two on smooth surfaces but loose below that, and
+blurred across depth edges, where its patches straddle two surfaces. Refinement keeps the
+network's answer as a prior and corrects it in two steps, both aggregating matching costs
+with a guided filter (He et al.) whose guide is the left grey image: a pixel borrows
+evidence from neighbours of its own brightness, so the two sides of an edge do not mix,
+and weakly textured pixels inherit the matches of their surface.
+
+Band search, a cost-volume filter (Hosni et al.) whose labels are offsets from the prior:
 
 1. The right view is sampled at x - d0(x) - k for offsets k in [-radius, radius] (bicubic),
-   so every candidate is the network's own disparity field shifted by a constant.
-2. Each candidate is scored by zero-mean normalised cross-correlation (ZNCC) of grey
-   values over a `window` x `window` box. Because the field d0 itself is followed inside
-   the box, slanted surfaces match as well as fronto-parallel ones.
-3. The best offset is refined to sub-step precision by a parabola through its neighbours.
-4. A pixel takes the correction only where the match is trustworthy: the best score is at
-   least `min_score`, it is not on the edge of the band (the true match may lie outside),
-   it beats every offset more than one step away by `uniqueness` (in 1 - ZNCC, as SGBM's
-   uniqueness ratio), the left window has contrast (grey std >= `min_contrast`) and the
-   match lies inside the right image. Elsewhere the network's disparity is kept.
+   so each candidate is the network's own disparity field shifted by a constant, and
+   slanted surfaces match as well as fronto-parallel ones.
+2. Each candidate's matching cost is 1 - ZNCC of grey values over a small `window` box
+   (invariant to gain and offset differences between the cameras), aggregated over a
+   (2 `filter_radius` + 1)^2 guided box.
+3. The lowest aggregated cost wins, refined below a step by a parabola through its
+   neighbours. A pixel keeps its disparity where that optimum is on the edge of the band
+   (the true match may lie outside it), where the cost has no proper minimum (no texture
+   at all) or where the match leaves the right image.
 
-Corrections are bounded by `radius`: errors of the network beyond it are neither fixed
-nor made worse by more than that. The uncertainty output stays the network's own. The
-defaults (+-8 px in 1 px steps, a 15 px window; 17 candidates, about 0.2-0.3 s per
-741x500 pair on 2 cores) were chosen on warped texture photographs of the training set
-and on synthetic scenes outside both the training and the benchmark seeds; +-3 px in
-0.5 px steps with an 11 px window did less there. bench/default_model.py prints the
-effect on its sets.
+Offsets spread a smooth error's correction over a surface, but not across a blurred depth
+edge, where the error itself jumps. Edge snapping then lets each pixel take the disparity
+of a neighbour `snap` px away (left, right, up or down) where that neighbour's whole
+disparity map, so shifted, explains the pair better around the pixel (by `snap_margin`,
+and by at most `snap_limit` px of change): the per-pixel cost
+is the difference of the two views' locally normalised grey values (each view normalised
+in its own geometry, so a map whose values jump is not penalised for it), truncated at
+`snap_cost` and aggregated over a (2 `snap_radius` + 1)^2 guided box. A pixel on the wrong
+side of an edge finds the surface it belongs to one or two neighbours away.
+
+Corrections by the band search are bounded by `radius`; snapping only copies disparities
+present nearby. Errors of the network beyond both are not fixed. The uncertainty output
+stays the network's own. The defaults were chosen on warped texture photographs of the
+training set and on synthetic scenes outside both the training and the benchmark seeds;
+the model card gives the figures, and bench/default_model.py the effect on its sets.
 """
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-# Rows per band: the (offsets, rows, W) score stack stays a few tens of MB at any width.
-BAND_ROWS = 128
 
 
 @dataclass(frozen=True)
 class RefineConfig:
     radius: float = 8.0  # px searched either side of the network's disparity
     step: float = 1.0  # px between candidate offsets
-    window: int = 15  # odd box side for ZNCC, px
-    min_score: float = 0.5  # ZNCC of the best offset
-    uniqueness: float = 0.1  # (1 - ZNCC) margin over offsets more than one step away
-    min_contrast: float = 0.01  # grey std (0-1 scale) of the left window
+    window: int = 7  # odd box side of the ZNCC matching cost, px
+    filter_radius: int = 11  # guided-filter box radius of the band search, px
+    filter_eps: float = 0.01  # guided-filter regulariser, a grey variance (0-1 scale)
+    snap: tuple[int, ...] = (4, 8)  # px to the neighbours whose disparity is tried; () off
+    snap_radius: int = 7  # guided-filter box radius of edge snapping, px
+    snap_cost: float = 2.0  # truncation of the normalised grey difference
+    snap_margin: float = 0.02  # aggregated cost a neighbour's disparity must gain to be taken
+    snap_limit: float = 16.0  # px: the largest change a snap may make
+    min_contrast: float = 0.0  # grey std (0-1 scale) over the ZNCC window below which a
+    # pixel keeps its prior (0: off; flat pixels then inherit their surface's match)
 
     def __post_init__(self) -> None:
         if not self.radius > 0 or not self.step > 0 or self.step > self.radius:
@@ -52,10 +69,18 @@ class RefineConfig:
                              f"radius {self.radius}")
         if self.window < 3 or self.window % 2 == 0:
             raise ValueError(f"refinement window must be an odd number >= 3, got {self.window}")
-        if not -1.0 <= self.min_score <= 1.0:
-            raise ValueError(f"min_score is a ZNCC in [-1, 1], got {self.min_score}")
-        if not 0.0 <= self.uniqueness < 1.0:
-            raise ValueError(f"uniqueness must be in [0, 1), got {self.uniqueness}")
+        if self.filter_radius < 1 or self.snap_radius < 1:
+            raise ValueError(f"filter_radius and snap_radius must be >= 1 px, got "
+                             f"{self.filter_radius} and {self.snap_radius}")
+        if not self.filter_eps > 0:
+            raise ValueError(f"filter_eps must be > 0, got {self.filter_eps}")
+        if any(int(s) != s or s < 1 for s in self.snap):
+            raise ValueError(f"snap distances must be whole px >= 1, got {self.snap}")
+        if self.min_contrast < 0:
+            raise ValueError(f"min_contrast must be >= 0, got {self.min_contrast}")
+        if not self.snap_cost > 0 or self.snap_margin < 0 or not self.snap_limit > 0:
+            raise ValueError(f"snapping needs snap_cost > 0, snap_margin >= 0 and snap_limit > 0, "
+                             f"got {self.snap_cost}, {self.snap_margin} and {self.snap_limit}")
 
     @property
     def offsets(self) -> np.ndarray:
@@ -72,73 +97,190 @@ def grey(image: np.ndarray) -> np.ndarray:
 
 
 def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
-                     config: RefineConfig = RefineConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """Refined (H, W) float32 disparity and the (H, W) bool mask of corrected pixels.
+                     config: RefineConfig = RefineConfig(), threads: int | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Refined (H, W) float32 disparity and the (H, W) bool mask of the pixels changed.
 
     left/right: the rectified pair at the disparity's size (RGB or grey uint8).
+    threads: row bands refined at once (default: the CPUs this process may use). numpy and
+        OpenCV release the GIL and each band's filters are single-threaded, so two bands
+        on two cores take little more than half the time of one.
     """
     L, R = grey(left), grey(right)
     d0 = np.asarray(disparity, dtype=np.float32)
     if L.shape != R.shape or L.shape != d0.shape:
         raise ValueError(f"refinement needs the pair and the disparity at one size, got "
                          f"{L.shape}, {R.shape} and {d0.shape}")
-    out = d0.copy()
-    accepted = np.zeros(d0.shape, dtype=bool)
-    halo = config.window // 2
-    h = d0.shape[0]
-    for top in range(0, h, BAND_ROWS):
-        bottom = min(h, top + BAND_ROWS)
+    threads = threads or len(os.sched_getaffinity(0))
+    zr = config.window // 2
+    mean = _box(L, zr)
+    textured = np.sqrt(np.maximum(_box(L * L, zr) - mean * mean, 0.0)) >= config.min_contrast
+    d = _in_bands(_band_search, zr + 2 * config.filter_radius, L, R, d0, config, threads)
+    d = np.where(textured, d, d0)
+    if config.snap:
+        snapped = _in_bands(_snap_edges, max(config.snap) + 2 * config.snap_radius
+                            + _NORM_RADIUS, L, R, d, config, threads)
+        d = np.where(textured, snapped, d)
+    return d, d != d0
+
+
+def _in_bands(stage, halo: int, L: np.ndarray, R: np.ndarray, d: np.ndarray,
+              cfg: RefineConfig, threads: int) -> np.ndarray:
+    """stage(L, R, d, cfg) over row bands at once, each with the `halo` rows its answer needs.
+
+    Rectified views match row to row, so a band of both views is a valid pair: every kept
+    row is computed from the same rows as in one pass over the whole image.
+    """
+    h = d.shape[0]
+    size = -(-h // max(1, threads))
+    if threads <= 1 or size < halo:
+        return stage(L, R, d, cfg)
+
+    def run(top: int) -> np.ndarray:
+        bottom = min(h, top + size)
         lo, hi = max(0, top - halo), min(h, bottom + halo)
-        d, ok = _refine_band(L[lo:hi], R, d0[lo:hi], lo, config)
-        out[top:bottom], accepted[top:bottom] = d[top - lo:bottom - lo], ok[top - lo:bottom - lo]
-    return out, accepted
+        return stage(L[lo:hi], R[lo:hi], d[lo:hi], cfg)[top - lo:bottom - lo]
+
+    with ThreadPoolExecutor(threads) as pool:
+        return np.concatenate(list(pool.map(run, range(0, h, size))))
 
 
-def _refine_band(L: np.ndarray, R: np.ndarray, d0: np.ndarray, row0: int,
-                 cfg: RefineConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Refine rows row0 .. row0 + len(L) of the image (L and d0 are those rows)."""
-    rows, w = L.shape
-    size = (cfg.window, cfg.window)
+def _box(a: np.ndarray, radius: int) -> np.ndarray:
+    side = 2 * radius + 1
+    return cv2.boxFilter(a, -1, (side, side), borderType=cv2.BORDER_REFLECT)
 
-    def box(a: np.ndarray) -> np.ndarray:
-        return cv2.boxFilter(a, -1, size, borderType=cv2.BORDER_REFLECT)
 
-    xs = np.broadcast_to(np.arange(w, dtype=np.float32), (rows, w))
-    ys = np.repeat(np.arange(row0, row0 + rows, dtype=np.float32)[:, None], w, axis=1)
+class _GuidedFilter:
+    """He et al.'s guided filter with a grey guide, its guide-only terms computed once."""
+
+    def __init__(self, guide: np.ndarray, radius: int, eps: float) -> None:
+        self.guide, self.radius = guide, radius
+        self.mean = _box(guide, radius)
+        self.var = _box(guide * guide, radius)
+        self.var -= self.mean * self.mean
+        self.var += eps
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        """mean(a) I + mean(b), with a = cov(I, p) / (var(I) + eps), b = mean(p) - a mean(I)."""
+        r = self.radius
+        mean_p = _box(p, r)
+        a = _box(self.guide * p, r)
+        a -= self.mean * mean_p
+        a /= self.var
+        mean_p -= a * self.mean  # now b
+        out = _box(a, r)
+        out *= self.guide
+        out += _box(mean_p, r)
+        return out
+
+
+def _put(dst: np.ndarray, src: np.ndarray | float, where: np.ndarray) -> None:
+    """dst[where] = src, in place: OpenCV's masked copy runs at the same speed for any
+    mask, numpy's slows several times on a scattered one."""
+    if not isinstance(src, np.ndarray):
+        src = np.full(dst.shape, src, dtype=dst.dtype)
+    cv2.copyTo(src, where.view(np.uint8), dst)
+
+
+def _pixel_grid(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    h, w = shape
+    xs = np.broadcast_to(np.arange(w, dtype=np.float32), (h, w))
+    ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w))
+    return xs, np.ascontiguousarray(ys)
+
+
+def _sample(image: np.ndarray, x: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    return cv2.remap(image, x, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _band_search(L: np.ndarray, R: np.ndarray, d0: np.ndarray, cfg: RefineConfig) -> np.ndarray:
+    """The best offset from d0 in the band, by guided-filtered 1 - ZNCC, with a parabola.
+
+    The slices are visited once and only the running best with its two neighbours is kept,
+    so memory stays a few images whatever the band.
+    """
+    zr = cfg.window // 2
+    guided = _GuidedFilter(L, cfg.filter_radius, cfg.filter_eps)
+    xs, ys = _pixel_grid(d0.shape)
     base = xs - d0  # where the network's own disparity lands in the right view
-    mean_l = box(L)
-    var_l = np.maximum(box(L * L) - mean_l * mean_l, 0.0)
+    mean_l = _box(L, zr)
+    var_l = np.maximum(_box(L * L, zr) - mean_l * mean_l, 0.0)
     offsets = cfg.offsets
-    scores = np.empty((len(offsets), rows, w), dtype=np.float32)
-    for i, k in enumerate(offsets):  # in place: the loop is most of the time
-        shifted = cv2.remap(R, base - k, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-        mean_r = box(shifted)
-        cov = box(L * shifted)
+    best = np.zeros(d0.shape, dtype=np.float32)  # the index of the best offset so far
+    c_best = np.full(d0.shape, np.inf, dtype=np.float32)
+    c_minus, c_plus = np.zeros_like(c_best), np.zeros_like(c_best)
+    previous = None
+    for i, k in enumerate(offsets):
+        x_right = base - k
+        shifted = _sample(R, x_right, ys)
+        mean_r = _box(shifted, zr)
+        cov = _box(L * shifted, zr)
         cov -= mean_l * mean_r
-        norm = box(shifted * shifted)
+        norm = _box(shifted * shifted, zr)
         norm -= mean_r * mean_r
         np.maximum(norm, 0.0, out=norm)
         norm *= var_l
         norm += 1e-8
         np.sqrt(norm, out=norm)
-        np.divide(cov, norm, out=scores[i])
+        cost = 1.0 - cov / norm
+        np.minimum(cost, 1.0, out=cost)  # anti-correlation is no worse than none
+        cost[x_right < 0] = 1.0  # off the right image
+        cost = guided(cost)
+        _put(c_plus, cost, best == i - 1)  # the previous best's right neighbour is this slice
+        better = cost < c_best
+        _put(best, i, better)
+        np.minimum(c_best, cost, out=c_best)
+        if previous is not None:
+            _put(c_minus, previous, better)
+        previous = cost
 
-    best = scores.argmax(axis=0)
-    centre = np.clip(best, 1, len(offsets) - 2)
-    s_minus, s_best, s_plus = (np.take_along_axis(scores, (centre + j)[None], 0)[0]
-                               for j in (-1, 0, 1))
-    curvature = s_minus - 2 * s_best + s_plus  # < 0 at a proper maximum
-    peaked = curvature < -1e-6
-    delta = np.where(peaked, 0.5 * (s_minus - s_plus) / np.where(peaked, curvature, -1.0), 0.0)
-    refined = d0 + offsets[centre] + np.clip(delta, -0.5, 0.5) * cfg.step
+    curvature = c_minus - 2 * c_best + c_plus  # > 0 at a proper minimum
+    best = best.astype(np.intp)
+    inside = (best > 0) & (best < len(offsets) - 1)
+    peaked = inside & (curvature > 1e-6)
+    delta = np.where(peaked, 0.5 * (c_minus - c_plus) / np.where(peaked, curvature, 1.0), 0.0)
+    refined = d0 + offsets[best] + np.clip(delta, -0.5, 0.5) * cfg.step
+    accepted = peaked & (xs - refined >= 0)
+    return np.where(accepted, refined, d0).astype(np.float32)
 
-    for j in (-1, 0, 1):  # the best offset and its neighbours out: the runner-up is the rest
-        near = np.clip(best + j, 0, len(offsets) - 1)[None]
-        np.put_along_axis(scores, near, -1.0, axis=0)
-    runner_up = scores.max(axis=0)
-    accepted = ((best > 0) & (best < len(offsets) - 1) & peaked
-                & (s_best >= cfg.min_score)
-                & ((1.0 - runner_up) * (1.0 - cfg.uniqueness) > 1.0 - s_best)
-                & (np.sqrt(var_l) >= cfg.min_contrast)
-                & (xs - refined >= 0))
-    return np.where(accepted, refined, d0).astype(np.float32), accepted
+
+_NORM_RADIUS = 3  # px: the box of the local normalisation used by snapping
+
+
+def _normalised(image: np.ndarray, radius: int = _NORM_RADIUS, eps: float = 1e-4) -> np.ndarray:
+    """Grey values less their local mean, over their local std: gain and offset free."""
+    mean = _box(image, radius)
+    var = np.maximum(_box(image * image, radius) - mean * mean, 0.0)
+    return (image - mean) / np.sqrt(var + eps)
+
+
+def _shifted(d: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """d moved so that pixel (y, x) holds d(y + dy, x + dx); edges repeat."""
+    h, w = d.shape
+    rows = np.clip(np.arange(h) + dy, 0, h - 1)
+    cols = np.clip(np.arange(w) + dx, 0, w - 1)
+    return d[rows[:, None], cols[None, :]]
+
+
+def _snap_edges(L: np.ndarray, R: np.ndarray, d: np.ndarray, cfg: RefineConfig) -> np.ndarray:
+    """Each pixel takes the neighbour's disparity whose shifted map matches best around it."""
+    guided = _GuidedFilter(L, cfg.snap_radius, cfg.filter_eps)
+    xs, ys = _pixel_grid(d.shape)
+    left_n, right_n = _normalised(L), _normalised(R)
+
+    def cost(candidate: np.ndarray) -> np.ndarray:
+        x_right = xs - candidate
+        diff = np.abs(left_n - _sample(right_n, x_right, ys))
+        np.minimum(diff, cfg.snap_cost, out=diff)
+        diff[x_right < 0] = cfg.snap_cost
+        return guided(diff)
+
+    out, lowest = d.copy(), cost(d)
+    for s in cfg.snap:
+        for dy, dx in ((0, -s), (0, s), (-s, 0), (s, 0)):
+            candidate = _shifted(d, dy, dx)
+            c = cost(candidate)
+            better = (c < lowest - cfg.snap_margin) & (np.abs(candidate - d) <= cfg.snap_limit)
+            _put(out, candidate, better)
+            _put(lowest, c, better)
+    return out

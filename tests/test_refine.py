@@ -1,4 +1,5 @@
-"""Sub-pixel refinement: recovers a known shift, keeps the prior where it cannot match."""
+"""Refinement: recovers a known shift, sharpens a blurred depth edge, keeps the prior where
+it cannot match."""
 
 from __future__ import annotations
 
@@ -6,7 +7,6 @@ import cv2
 import numpy as np
 import pytest
 
-import model.refine as refine_mod
 from model.data.evalsets import smooth_disparity_field, warp_to_right
 from model.refine import RefineConfig, refine_disparity
 
@@ -41,6 +41,42 @@ def test_recovers_the_true_disparity_from_an_offset_prior(smooth_pair):
     assert accepted[inner].mean() > 0.95
 
 
+@pytest.fixture(scope="module")
+def edge_pair():
+    """A bright textured square at 18 px over a darker textured background at 6 px.
+
+    Returns the pair, the true left disparity and the left pixels that the right view sees.
+    """
+    h, w, top, bottom, x0, x1, near, far = 96, 192, 28, 68, 80, 140, 18, 6
+    background = (_textured(h, w + far, seed=1) * 0.45).astype(np.uint8)
+    foreground = (96 + _textured(h, w + near, seed=2) * 0.6).astype(np.uint8)
+    inside = np.zeros((h, w), bool)
+    inside[top:bottom, x0:x1] = True
+    left = np.where(inside[..., None], foreground[:, :w], background[:, :w])
+    cols = np.arange(w)
+    right = background[:, cols + far].copy()  # right x sees left x + d
+    seen = (cols + near >= x0) & (cols + near < x1)
+    right[top:bottom, seen] = foreground[top:bottom, cols[seen] + near]
+    truth = np.where(inside, near, far).astype(np.float32)
+    rows = (np.arange(h) >= top) & (np.arange(h) < bottom)
+    behind = (cols - far + near >= x0) & (cols - far + near < x1)  # right x - 6 shows the square
+    visible = (inside | ~(rows[:, None] & behind[None])) & (cols - truth >= 0)
+    return left, right, truth, visible
+
+
+def test_sharpens_a_blurred_depth_edge(edge_pair):
+    left, right, truth, visible = edge_pair
+    prior = cv2.blur(truth, (9, 9)) + 0.4  # the network's edge blur: ramps of 4 px either side
+    refined, _ = refine_disparity(left, right, prior)
+    edge = cv2.dilate((cv2.Laplacian(truth, cv2.CV_32F) != 0).astype(np.uint8),
+                      np.ones((9, 9), np.uint8)).astype(bool) & visible
+    prior_bad = (np.abs(prior - truth) > 1)[edge].mean()
+    refined_bad = (np.abs(refined - truth) > 1)[edge].mean()
+    assert prior_bad > 0.3
+    assert refined_bad < prior_bad / 3
+    assert np.abs(refined - truth)[visible].mean() < np.abs(prior - truth)[visible].mean() / 3
+
+
 def test_keeps_the_prior_without_texture():
     flat = np.full((48, 96, 3), 128, np.uint8)
     prior = np.full((48, 96), 7.5, np.float32)
@@ -49,24 +85,42 @@ def test_keeps_the_prior_without_texture():
     np.testing.assert_array_equal(refined, prior)
 
 
-def test_corrections_stay_inside_the_band(smooth_pair):
+def test_min_contrast_keeps_the_prior_on_a_flat_patch(smooth_pair):
     left, right, field, _ = smooth_pair
-    cfg = RefineConfig(radius=2.0)
+    left = left.copy()
+    left[30:70, 60:120] = 0  # saturated black: nothing of its own to match
+    prior = field + 1.0
+    flat = np.zeros(field.shape, bool)
+    flat[33:67, 63:117] = True  # whole 7x7 windows inside the patch
+    inherited, _ = refine_disparity(left, right, prior)
+    kept, _ = refine_disparity(left, right, prior, RefineConfig(min_contrast=0.002))
+    assert (inherited[flat] != prior[flat]).mean() > 0.5  # off, the patch takes its
+    np.testing.assert_array_equal(kept[flat], prior[flat])  # neighbours' correction
+    assert (kept == inherited)[~flat].mean() > 0.95  # elsewhere the gate changes little
+
+
+def test_the_band_search_stays_inside_the_band(smooth_pair):
+    left, right, field, _ = smooth_pair
+    cfg = RefineConfig(radius=2.0, snap=())
     prior = field + 6.0  # the truth lies outside the band: it is neither found nor faked
-    refined, accepted = refine_disparity(left, right, prior, cfg)
+    refined, _ = refine_disparity(left, right, prior, cfg)
     assert np.abs(refined - prior).max() <= cfg.radius - cfg.step / 2 + 1e-5
-    assert accepted.mean() < 0.2  # band-edge optima and weak scores are refused
 
 
-def test_bands_give_the_same_answer_as_one_pass(smooth_pair, monkeypatch):
-    left, right, field, _ = smooth_pair
-    prior = field + 0.8
-    monkeypatch.setattr(refine_mod, "BAND_ROWS", 10_000)
-    whole = refine_disparity(left, right, prior)
-    monkeypatch.setattr(refine_mod, "BAND_ROWS", 17)
-    banded = refine_disparity(left, right, prior)
-    np.testing.assert_array_equal(whole[0], banded[0])
-    np.testing.assert_array_equal(whole[1], banded[1])
+def test_snapping_only_takes_a_neighbours_disparity(edge_pair):
+    left, right, truth, _ = edge_pair
+    prior = cv2.blur(truth, (9, 9))
+    cfg = RefineConfig(snap=(4, 8))
+    searched, _ = refine_disparity(left, right, prior, RefineConfig(snap=()))
+    snapped, changed = refine_disparity(left, right, prior, cfg)
+    h, w = truth.shape
+    ys, xs = np.mgrid[:h, :w]
+    options = [searched] + [searched[np.clip(ys + dy, 0, h - 1), np.clip(xs + dx, 0, w - 1)]
+                            for s in cfg.snap for dy, dx in ((0, -s), (0, s), (-s, 0), (s, 0))]
+    assert (snapped != searched).any()  # it did snap somewhere
+    assert np.any([snapped == o for o in options], axis=0).all()
+    assert np.abs(snapped - searched).max() <= cfg.snap_limit
+    np.testing.assert_array_equal(changed, snapped != prior)
 
 
 def test_grey_inputs_match_rgb(smooth_pair):
@@ -81,8 +135,11 @@ def test_grey_inputs_match_rgb(smooth_pair):
     (dict(window=1), "odd number"),
     (dict(step=9.0), "step <= radius"),
     (dict(radius=0.0), "step <= radius"),
-    (dict(min_score=1.5), "ZNCC"),
-    (dict(uniqueness=1.0), "uniqueness"),
+    (dict(filter_radius=0), "filter_radius"),
+    (dict(filter_eps=0.0), "filter_eps"),
+    (dict(snap=(2.5,)), "whole px"),
+    (dict(snap_margin=-0.1), "snap_margin"),
+    (dict(min_contrast=-1.0), "min_contrast"),
 ])
 def test_bad_settings(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -98,3 +155,12 @@ def test_sizes_must_agree():
 def test_offsets_cover_the_band_symmetrically():
     np.testing.assert_allclose(RefineConfig(radius=1.0, step=0.5).offsets, [-1, -0.5, 0, 0.5, 1])
     np.testing.assert_allclose(RefineConfig(radius=1.2, step=0.5).offsets, [-1, -0.5, 0, 0.5, 1])
+
+
+def test_bands_in_threads_give_the_answer_of_one_pass(edge_pair):
+    left, right, truth, _ = edge_pair
+    prior = cv2.blur(truth, (9, 9)) + 0.3
+    one, one_changed = refine_disparity(left, right, prior, threads=1)
+    bands, bands_changed = refine_disparity(left, right, prior, threads=2)
+    np.testing.assert_allclose(bands, one, atol=1e-4)
+    assert (bands_changed == one_changed).mean() > 0.999
