@@ -24,18 +24,21 @@ Band search, a cost-volume filter (Hosni et al.) whose labels are offsets from t
 Offsets spread a smooth error's correction over a surface, but not across a blurred depth
 edge, where the error itself jumps. Edge snapping then lets each pixel take the disparity
 of a neighbour `snap` px away (left, right, up or down) where that neighbour's whole
-disparity map, so shifted, explains the pair better around the pixel (by `snap_margin`,
-and by at most `snap_limit` px of change): the per-pixel cost
-is the difference of the two views' locally normalised grey values (each view normalised
-in its own geometry, so a map whose values jump is not penalised for it), truncated at
+disparity map, so shifted, explains the pair better around the pixel, by at least
+`snap_margin` and for at most `snap_limit` px of change. Its per-pixel cost is the
+difference of the two views' locally normalised grey values (each view normalised in its
+own geometry, so a map whose values jump is not penalised for it), truncated at
 `snap_cost` and aggregated over a (2 `snap_radius` + 1)^2 guided box. A pixel on the wrong
 side of an edge finds the surface it belongs to one or two neighbours away.
 
 Corrections by the band search are bounded by `radius`; snapping only copies disparities
-present nearby. Errors of the network beyond both are not fixed. The uncertainty output
-stays the network's own. The defaults were chosen on warped texture photographs of the
-training set and on synthetic scenes outside both the training and the benchmark seeds;
-the model card gives the figures, and bench/default_model.py the effect on its sets.
+present nearby. Errors of the network beyond both are not fixed. With `min_contrast` > 0,
+pixels whose window is flatter than that keep the prior. The uncertainty output stays the
+network's own. Row bands run in threads, each with the rows its filters need.
+
+The defaults were chosen on warped texture photographs of the training set and on
+synthetic scenes outside both the training and the benchmark seeds; the model card gives
+the figures, and bench/default_model.py the effect on its sets.
 """
 
 from __future__ import annotations
