@@ -116,14 +116,17 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
                          f"{L.shape}, {R.shape} and {d0.shape}")
     threads = threads or len(os.sched_getaffinity(0))
     zr = config.window // 2
-    mean = _box(L, zr)
-    textured = np.sqrt(np.maximum(_box(L * L, zr) - mean * mean, 0.0)) >= config.min_contrast
-    d = _in_bands(_band_search, zr + 2 * config.filter_radius, L, R, d0, config, threads)
-    d = np.where(textured, d, d0)
+    flat = None  # windows too flat to correct, which keep the prior (min_contrast > 0)
+    if config.min_contrast > 0:
+        flat = np.sqrt(_local_mean_var(L, zr)[1]) < config.min_contrast
+    stages = [(_band_search, zr + 2 * config.filter_radius)]
     if config.snap:
-        snapped = _in_bands(_snap_edges, max(config.snap) + 2 * config.snap_radius
-                            + _NORM_RADIUS, L, R, d, config, threads)
-        d = np.where(textured, snapped, d)
+        stages.append((_snap_edges, max(config.snap) + 2 * config.snap_radius + _NORM_RADIUS))
+    d = d0
+    for stage, halo in stages:
+        d = _in_bands(stage, halo, L, R, d, config, threads)
+        if flat is not None:  # before snapping too: flat pixels offer no candidates
+            np.copyto(d, d0, where=flat)
     return d, d != d0
 
 
@@ -151,6 +154,12 @@ def _in_bands(stage, halo: int, L: np.ndarray, R: np.ndarray, d: np.ndarray,
 def _box(a: np.ndarray, radius: int) -> np.ndarray:
     side = 2 * radius + 1
     return cv2.boxFilter(a, -1, (side, side), borderType=cv2.BORDER_REFLECT)
+
+
+def _local_mean_var(image: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and variance over the (2 radius + 1)^2 box around each pixel."""
+    mean = _box(image, radius)
+    return mean, np.maximum(_box(image * image, radius) - mean * mean, 0.0)
 
 
 class _GuidedFilter:
@@ -206,8 +215,7 @@ def _band_search(L: np.ndarray, R: np.ndarray, d0: np.ndarray, cfg: RefineConfig
     guided = _GuidedFilter(L, cfg.filter_radius, cfg.filter_eps)
     xs, ys = _pixel_grid(d0.shape)
     base = xs - d0  # where the network's own disparity lands in the right view
-    mean_l = _box(L, zr)
-    var_l = np.maximum(_box(L * L, zr) - mean_l * mean_l, 0.0)
+    mean_l, var_l = _local_mean_var(L, zr)
     offsets = cfg.offsets
     best = np.zeros(d0.shape, dtype=np.float32)  # the index of the best offset so far
     c_best = np.full(d0.shape, np.inf, dtype=np.float32)
@@ -252,8 +260,7 @@ _NORM_RADIUS = 3  # px: the box of the local normalisation used by snapping
 
 def _normalised(image: np.ndarray, radius: int = _NORM_RADIUS, eps: float = 1e-4) -> np.ndarray:
     """Grey values less their local mean, over their local std: gain and offset free."""
-    mean = _box(image, radius)
-    var = np.maximum(_box(image * image, radius) - mean * mean, 0.0)
+    mean, var = _local_mean_var(image, radius)
     return (image - mean) / np.sqrt(var + eps)
 
 
