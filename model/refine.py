@@ -31,6 +31,14 @@ own geometry, so a map whose values jump is not penalised for it), truncated at
 `snap_cost` and aggregated over a (2 `snap_radius` + 1)^2 guided box. A pixel on the wrong
 side of an edge finds the surface it belongs to one or two neighbours away.
 
+Occlusion filling (`occlusion`) last gives the pixels the right camera cannot see the
+disparity of the background beside them, as no matching can. A pixel is taken as occluded
+when two tests agree: its own map hides it (a pixel to its right lands on or behind the
+same right-view spot with a larger disparity), and the right view's map, refined from the
+left map warped across by the same two steps, disagrees with it by more than
+`occlusion_tol` px. It then takes the smaller of the nearest unoccluded disparities left
+and right of it on its row. Either test alone also flags pixels that are merely wrong.
+
 Corrections by the band search are bounded by `radius`; snapping only copies disparities
 present nearby. Errors of the network beyond both are not fixed. With `min_contrast` > 0,
 pixels whose window is flatter than that keep the prior. The uncertainty output stays the
@@ -43,6 +51,7 @@ the figures, and bench/default_model.py the effect on its sets.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -65,6 +74,8 @@ class RefineConfig:
     snap_limit: float = 16.0  # px: the largest change a snap may make
     min_contrast: float = 0.0  # grey std (0-1 scale) over the ZNCC window below which a
     # pixel keeps its prior (0: off; flat pixels then inherit their surface's match)
+    occlusion: bool = True  # fill occluded pixels from the background beside them
+    occlusion_tol: float = 2.0  # px of left-right disagreement an occluded pixel shows
 
     def __post_init__(self) -> None:
         if not self.radius > 0 or not self.step > 0 or self.step > self.radius:
@@ -79,6 +90,8 @@ class RefineConfig:
             raise ValueError(f"filter_eps must be > 0, got {self.filter_eps}")
         if any(int(s) != s or s < 1 for s in self.snap):
             raise ValueError(f"snap distances must be whole px >= 1, got {self.snap}")
+        if not self.occlusion_tol > 0:
+            raise ValueError(f"occlusion_tol must be > 0 px, got {self.occlusion_tol}")
         if self.min_contrast < 0:
             raise ValueError(f"min_contrast must be >= 0, got {self.min_contrast}")
         if not self.snap_cost > 0 or self.snap_margin < 0 or not self.snap_limit > 0:
@@ -127,6 +140,8 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
         d = _in_bands(stage, halo, L, R, d, config, threads)
         if flat is not None:  # before snapping too: flat pixels offer no candidates
             np.copyto(d, d0, where=flat)
+    if config.occlusion:
+        d = _fill_occlusions(L, R, d, config, threads)
     return d, d != d0
 
 
@@ -294,3 +309,64 @@ def _snap_edges(L: np.ndarray, R: np.ndarray, d: np.ndarray, cfg: RefineConfig) 
             _put(out, candidate, better)
             _put(lowest, c, better)
     return out
+
+
+def _mirror(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a[:, ::-1])
+
+
+def _fill_occlusions(L: np.ndarray, R: np.ndarray, d: np.ndarray, cfg: RefineConfig,
+                     threads: int) -> np.ndarray:
+    """d with the pixels both tests call occluded given their row's background disparity."""
+    # The right view's map: d warped across, then refined as a left map of the mirrored
+    # pair (mirrored, the right view is the left one of a rectified pair).
+    mirrored = dataclasses.replace(cfg, occlusion=False)
+    prior = _mirror(_warp_to_right(d))
+    d_right = _mirror(refine_disparity(_mirror(R), _mirror(L), prior, mirrored, threads)[0])
+    xs, ys = _pixel_grid(d.shape)
+    x_right = xs - d
+    seen = cv2.remap(d_right, x_right, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=-np.inf)  # spots off the right image disagree
+    occluded = (np.abs(seen - d) > cfg.occlusion_tol) & _hidden(d)
+    return _fill_from_row(d, occluded)
+
+
+def _hidden(d: np.ndarray, tol: float = 0.5) -> np.ndarray:
+    """Pixels whose right-view spot some pixel to their right lands on, or left of, by at
+    least `tol` px: in front of them, so the right camera cannot see them."""
+    landing = _pixel_grid(d.shape)[0] - d
+    nearest = np.minimum.accumulate(landing[:, ::-1], axis=1)[:, ::-1]  # min over x' >= x
+    hidden = np.zeros(d.shape, dtype=bool)
+    hidden[:, :-1] = nearest[:, 1:] <= landing[:, :-1] - tol
+    return hidden
+
+
+def _warp_to_right(d: np.ndarray) -> np.ndarray:
+    """The left map seen from the right camera: each pixel moves to x - d, the nearest
+    (largest disparity) wins, and spots no pixel lands on take their row's background."""
+    h, w = d.shape
+    target = np.rint(_pixel_grid(d.shape)[0] - d).astype(np.intp)
+    inside = (target >= 0) & (target < w)
+    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    out = np.full(d.shape, -np.inf, dtype=np.float32)
+    np.maximum.at(out, (rows[inside], target[inside]), d[inside])
+    empty = ~np.isfinite(out)
+    if empty.all():
+        return d.copy()
+    return _fill_from_row(out, empty)
+
+
+def _fill_from_row(d: np.ndarray, holes: np.ndarray) -> np.ndarray:
+    """d with each hole given the smaller of the nearest non-hole values left and right of
+    it on its row (the one side there is at a row's end; rows of holes keep d)."""
+    h, w = d.shape
+    columns = np.broadcast_to(np.arange(w), (h, w))
+    left = np.where(holes, -1, columns)
+    np.maximum.accumulate(left, axis=1, out=left)
+    right = np.where(holes, w, columns)
+    right = np.minimum.accumulate(right[:, ::-1], axis=1)[:, ::-1]
+    from_left = np.where(left >= 0, np.take_along_axis(d, np.maximum(left, 0), 1), np.inf)
+    from_right = np.where(right < w, np.take_along_axis(d, np.minimum(right, w - 1), 1), np.inf)
+    fill = np.minimum(from_left, from_right)
+    keep = ~holes | ~np.isfinite(fill)
+    return np.where(keep, d, fill).astype(np.float32)

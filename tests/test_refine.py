@@ -1,5 +1,5 @@
-"""Refinement: recovers a known shift, sharpens a blurred depth edge, keeps the prior where
-it cannot match."""
+"""Refinement: recovers a known shift, sharpens a blurred depth edge, fills occlusions from
+the background, keeps the prior where it cannot match."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from model.data.evalsets import smooth_disparity_field, warp_to_right
-from model.refine import RefineConfig, refine_disparity
+from model.refine import (RefineConfig, _fill_from_row, _hidden, _warp_to_right,
+                          refine_disparity)
 
 
 def _textured(h: int, w: int, seed: int = 0) -> np.ndarray:
@@ -77,6 +78,43 @@ def test_sharpens_a_blurred_depth_edge(edge_pair):
     assert np.abs(refined - truth)[visible].mean() < np.abs(prior - truth)[visible].mean() / 3
 
 
+def test_fills_the_occluded_strip_from_the_background(edge_pair):
+    left, right, truth, visible = edge_pair
+    strip = ~visible & (np.arange(truth.shape[1]) - truth >= 0)  # hidden by the square
+    assert strip[28:68, 68:80].all() and strip.sum() == 40 * 12
+    prior = cv2.blur(truth, (9, 9)) + 0.4
+    kept, _ = refine_disparity(left, right, prior, RefineConfig(occlusion=False))
+    filled, _ = refine_disparity(left, right, prior)
+    strip_error = np.abs(filled - truth)[strip].mean()
+    assert strip_error < 0.85 * np.abs(kept - truth)[strip].mean()
+    assert (np.abs(filled - truth)[strip] <= 1).mean() > 0.55
+    assert np.abs(filled - truth)[visible].mean() <= np.abs(kept - truth)[visible].mean() + 1e-3
+    changed = filled != kept  # only the background's values, and only where it is hidden
+    assert changed.any() and np.isin(filled[changed], kept[~changed]).all()
+
+
+def test_hidden_pixels_are_those_a_nearer_surface_covers():
+    d = np.full((2, 40), 4.0, np.float32)
+    d[:, 20:] = 12.0  # the near surface lands 8 px further left: it covers x 13..19 of the
+    hidden = _hidden(d)  # far one (x = 12 lands on the same spot as x = 20: a tie)
+    assert hidden[:, 13:20].all() and hidden.sum() == 2 * 7
+
+
+def test_the_left_map_warped_right_keeps_the_nearest_surface():
+    d = np.full((1, 40), 4.0, np.float32)
+    d[:, 20:30] = 12.0
+    right = _warp_to_right(d)
+    np.testing.assert_array_equal(right[0, 8:18], 12.0)  # the near surface, x - 12
+    np.testing.assert_array_equal(right[0, 18:26], 4.0)  # uncovered: the background behind
+    np.testing.assert_array_equal(right[0, :8], 4.0)
+
+
+def test_row_fill_takes_the_smaller_nearest_value():
+    d = np.array([[3.0, 9.0, 9.0, 7.0, 5.0], [9.0, 9.0, 2.0, 9.0, 8.0]], np.float32)
+    holes = np.array([[False, True, True, False, True], [True, True, True, True, True]])
+    np.testing.assert_array_equal(_fill_from_row(d, holes), [[3, 3, 3, 7, 7], d[1]])
+
+
 def test_keeps_the_prior_without_texture():
     flat = np.full((48, 96, 3), 128, np.uint8)
     prior = np.full((48, 96), 7.5, np.float32)
@@ -101,7 +139,7 @@ def test_min_contrast_keeps_the_prior_on_a_flat_patch(smooth_pair):
 
 def test_the_band_search_stays_inside_the_band(smooth_pair):
     left, right, field, _ = smooth_pair
-    cfg = RefineConfig(radius=2.0, snap=())
+    cfg = RefineConfig(radius=2.0, snap=(), occlusion=False)
     prior = field + 6.0  # the truth lies outside the band: it is neither found nor faked
     refined, _ = refine_disparity(left, right, prior, cfg)
     assert np.abs(refined - prior).max() <= cfg.radius - cfg.step / 2 + 1e-5
@@ -110,8 +148,8 @@ def test_the_band_search_stays_inside_the_band(smooth_pair):
 def test_snapping_only_takes_a_neighbours_disparity(edge_pair):
     left, right, truth, _ = edge_pair
     prior = cv2.blur(truth, (9, 9))
-    cfg = RefineConfig(snap=(4, 8))
-    searched, _ = refine_disparity(left, right, prior, RefineConfig(snap=()))
+    cfg = RefineConfig(snap=(4, 8), occlusion=False)
+    searched, _ = refine_disparity(left, right, prior, RefineConfig(snap=(), occlusion=False))
     snapped, changed = refine_disparity(left, right, prior, cfg)
     h, w = truth.shape
     ys, xs = np.mgrid[:h, :w]
@@ -140,6 +178,7 @@ def test_grey_inputs_match_rgb(smooth_pair):
     (dict(snap=(2.5,)), "whole px"),
     (dict(snap_margin=-0.1), "snap_margin"),
     (dict(min_contrast=-1.0), "min_contrast"),
+    (dict(occlusion_tol=0.0), "occlusion_tol"),
 ])
 def test_bad_settings(kwargs, message):
     with pytest.raises(ValueError, match=message):
