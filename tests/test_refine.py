@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from model.data.evalsets import smooth_disparity_field, warp_to_right
-from model.refine import (RefineConfig, _fill_from_row, _hidden, _warp_to_right,
-                          refine_disparity)
+from model.refine import RefineConfig, _fill_from_row, _hidden, _warp_to_right, refine_disparity
 
 
 def _textured(h: int, w: int, seed: int = 0) -> np.ndarray:
