@@ -3,10 +3,10 @@
 The network reads 16x16 patches and its DPT head upsamples their features, so a small
 model's disparity is right to a pixel or two on smooth surfaces but loose below that, and
 blurred across depth edges, where its patches straddle two surfaces. Refinement keeps the
-network's answer as a prior and corrects it in two steps, both aggregating matching costs
-with a guided filter (He et al.) whose guide is the left grey image: a pixel borrows
-evidence from neighbours of its own brightness, so the two sides of an edge do not mix,
-and weakly textured pixels inherit the matches of their surface.
+network's answer as a prior and corrects it in three steps. The first two aggregate
+matching costs with a guided filter (He et al.) whose guide is the left grey image: a
+pixel borrows evidence from neighbours of its own brightness, so the two sides of an edge
+do not mix, and weakly textured pixels inherit the matches of their surface.
 
 Band search, a cost-volume filter (Hosni et al.) whose labels are offsets from the prior:
 
@@ -16,8 +16,13 @@ Band search, a cost-volume filter (Hosni et al.) whose labels are offsets from t
 2. Each candidate's matching cost is 1 - ZNCC of grey values over a small `window` box
    (invariant to gain and offset differences between the cameras), aggregated over a
    (2 `filter_radius` + 1)^2 guided box.
-3. The lowest aggregated cost wins, refined below a step by a parabola through its
-   neighbours. A pixel keeps its disparity where that optimum is on the edge of the band
+3. Semi-global matching (Hirschmueller) sums the costs along the four axis paths through
+   each pixel, each path paying `smooth_p1` where the offset changes by one step and
+   `smooth_p2` where it changes more, so a weak or ambiguous pixel follows the correction
+   of its surface. The offsets are relative to the prior, so it is the correction that is
+   kept smooth, not the surface, whose shape stays the network's.
+4. The lowest sum wins, refined below a step by a parabola through the aggregated costs
+   beside it. A pixel keeps its disparity where that optimum is on the edge of the band
    (the true match may lie outside it), where the cost has no proper minimum (no texture
    at all) or where the match leaves the right image.
 
@@ -34,15 +39,17 @@ side of an edge finds the surface it belongs to one or two neighbours away.
 Occlusion filling (`occlusion`) last gives the pixels the right camera cannot see the
 disparity of the background beside them, as no matching can. A pixel is taken as occluded
 when two tests agree: its own map hides it (a pixel to its right lands on or behind the
-same right-view spot with a larger disparity), and the right view's map, refined from the
-left map warped across by the same two steps, disagrees with it by more than
+same right-view spot with a larger disparity), and the right view's map, the left map
+warped across and corrected by a band search of its own, disagrees with it by more than
 `occlusion_tol` px. It then takes the smaller of the nearest unoccluded disparities left
 and right of it on its row. Either test alone also flags pixels that are merely wrong.
 
 Corrections by the band search are bounded by `radius`; snapping only copies disparities
 present nearby. Errors of the network beyond both are not fixed. With `min_contrast` > 0,
 pixels whose window is flatter than that keep the prior. The uncertainty output stays the
-network's own. Row bands run in threads, each with the rows its filters need.
+network's own. The filters run on row bands in threads, each with the rows it needs; the
+semi-global paths run over the whole image. The band's costs are kept whole: memory is two
+float32 images per offset (17 at the defaults).
 
 The defaults were chosen on warped texture photographs of the training set and on
 synthetic scenes outside both the training and the benchmark seeds; the model card gives
@@ -67,6 +74,8 @@ class RefineConfig:
     window: int = 7  # odd box side of the ZNCC matching cost, px
     filter_radius: int = 11  # guided-filter box radius of the band search, px
     filter_eps: float = 0.01  # guided-filter regulariser, a grey variance (0-1 scale)
+    smooth_p1: float = 0.1  # semi-global penalty of a one-step disparity change, in cost
+    smooth_p2: float = 0.5  # ... and of a larger one (0: no semi-global paths)
     snap: tuple[int, ...] = (4, 8)  # px to the neighbours whose disparity is tried; () off
     snap_radius: int = 7  # guided-filter box radius of edge snapping, px
     snap_cost: float = 2.0  # truncation of the normalised grey difference
@@ -86,6 +95,9 @@ class RefineConfig:
         if self.filter_radius < 1 or self.snap_radius < 1:
             raise ValueError(f"filter_radius and snap_radius must be >= 1 px, got "
                              f"{self.filter_radius} and {self.snap_radius}")
+        if self.smooth_p2 != 0 and not 0 <= self.smooth_p1 <= self.smooth_p2:
+            raise ValueError(f"semi-global penalties need 0 <= smooth_p1 <= smooth_p2 (or "
+                             f"smooth_p2 = 0: off), got {self.smooth_p1} and {self.smooth_p2}")
         if not self.filter_eps > 0:
             raise ValueError(f"filter_eps must be > 0, got {self.filter_eps}")
         if any(int(s) != s or s < 1 for s in self.snap):
@@ -132,13 +144,13 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
     flat = None  # windows too flat to correct, which keep the prior (min_contrast > 0)
     if config.min_contrast > 0:
         flat = np.sqrt(_local_mean_var(L, zr)[1]) < config.min_contrast
-    stages = [(_band_search, zr + 2 * config.filter_radius)]
+    d = _band_search(L, R, d0, config, threads)
+    if flat is not None:  # before snapping too: flat pixels offer no candidates
+        np.copyto(d, d0, where=flat)
     if config.snap:
-        stages.append((_snap_edges, max(config.snap) + 2 * config.snap_radius + _NORM_RADIUS))
-    d = d0
-    for stage, halo in stages:
-        d = _in_bands(stage, halo, L, R, d, config, threads)
-        if flat is not None:  # before snapping too: flat pixels offer no candidates
+        halo = max(config.snap) + 2 * config.snap_radius + _NORM_RADIUS
+        d = _in_bands(_snap_edges, halo, L, R, d, config, threads)
+        if flat is not None:
             np.copyto(d, d0, where=flat)
     if config.occlusion:
         d = _fill_occlusions(L, R, d, config, threads)
@@ -220,22 +232,15 @@ def _sample(image: np.ndarray, x: np.ndarray, ys: np.ndarray) -> np.ndarray:
     return cv2.remap(image, x, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
 
 
-def _band_search(L: np.ndarray, R: np.ndarray, d0: np.ndarray, cfg: RefineConfig) -> np.ndarray:
-    """The best offset from d0 in the band, by guided-filtered 1 - ZNCC, with a parabola.
-
-    The slices are visited once and only the running best with its two neighbours is kept,
-    so memory stays a few images whatever the band.
-    """
+def _band_costs(L: np.ndarray, R: np.ndarray, d0: np.ndarray, cfg: RefineConfig) -> np.ndarray:
+    """(H, W, offsets) guided-filtered 1 - ZNCC of each offset from d0 in the band."""
     zr = cfg.window // 2
     guided = _GuidedFilter(L, cfg.filter_radius, cfg.filter_eps)
     xs, ys = _pixel_grid(d0.shape)
     base = xs - d0  # where the network's own disparity lands in the right view
     mean_l, var_l = _local_mean_var(L, zr)
     offsets = cfg.offsets
-    best = np.zeros(d0.shape, dtype=np.float32)  # the index of the best offset so far
-    c_best = np.full(d0.shape, np.inf, dtype=np.float32)
-    c_minus, c_plus = np.zeros_like(c_best), np.zeros_like(c_best)
-    previous = None
+    volume = np.empty(d0.shape + (len(offsets),), dtype=np.float32)
     for i, k in enumerate(offsets):
         x_right = base - k
         shifted = _sample(R, x_right, ys)
@@ -251,23 +256,71 @@ def _band_search(L: np.ndarray, R: np.ndarray, d0: np.ndarray, cfg: RefineConfig
         cost = 1.0 - cov / norm
         np.minimum(cost, 1.0, out=cost)  # anti-correlation is no worse than none
         cost[x_right < 0] = 1.0  # off the right image
-        cost = guided(cost)
-        _put(c_plus, cost, best == i - 1)  # the previous best's right neighbour is this slice
-        better = cost < c_best
-        _put(best, i, better)
-        np.minimum(c_best, cost, out=c_best)
-        if previous is not None:
-            _put(c_minus, previous, better)
-        previous = cost
+        volume[..., i] = guided(cost)
+    return volume
 
+
+def _band_search(L: np.ndarray, R: np.ndarray, d0: np.ndarray, cfg: RefineConfig,
+                 threads: int = 1) -> np.ndarray:
+    """The best offset from d0 in the band, by guided-filtered 1 - ZNCC (summed along four
+    semi-global paths when `smooth_p2` > 0), refined below a step by a parabola."""
+    costs = _in_bands(_band_costs, cfg.window // 2 + 2 * cfg.filter_radius, L, R, d0, cfg, threads)
+    scores = costs
+    if cfg.smooth_p2 > 0:
+        scores = _semi_global(costs, cfg.smooth_p1, cfg.smooth_p2)
+    offsets = cfg.offsets
+    best = np.argmin(scores, axis=-1)
+    inner = np.clip(best, 1, len(offsets) - 2)[..., None]
+    c_minus, c_best, c_plus = (np.take_along_axis(costs, inner + o, -1)[..., 0] for o in (-1, 0, 1))
     curvature = c_minus - 2 * c_best + c_plus  # > 0 at a proper minimum
-    best = best.astype(np.intp)
-    inside = (best > 0) & (best < len(offsets) - 1)
-    peaked = inside & (curvature > 1e-6)
+    peaked = (best > 0) & (best < len(offsets) - 1) & (curvature > 1e-6)
     delta = np.where(peaked, 0.5 * (c_minus - c_plus) / np.where(peaked, curvature, 1.0), 0.0)
     refined = d0 + offsets[best] + np.clip(delta, -0.5, 0.5) * cfg.step
-    accepted = peaked & (xs - refined >= 0)
+    accepted = peaked & (_pixel_grid(d0.shape)[0] - refined >= 0)
     return np.where(accepted, refined, d0).astype(np.float32)
+
+
+def _semi_global(costs: np.ndarray, p1: float, p2: float) -> np.ndarray:
+    """Costs summed along the four axis paths of semi-global matching (Hirschmueller).
+
+    Along a path each pixel adds the cheapest way to arrive from the previous one: the same
+    offset for free, one step more or less for `p1`, any other for `p2`. The labels are
+    offsets from the network's own disparity, so what is kept smooth is the correction,
+    and the surfaces keep the shape the network gave them.
+    """
+    total = np.zeros_like(costs)
+    _paths_along_rows(costs, total, p1, p2)
+    _paths_along_rows(costs.transpose(1, 0, 2), total.transpose(1, 0, 2), p1, p2)
+    return total
+
+
+def _paths_along_rows(costs: np.ndarray, total: np.ndarray, p1: float, p2: float) -> None:
+    """total += the forward and the backward path costs along axis 1 of (rows, steps, N).
+
+    Both directions advance together, stacked as one (2 rows, N) array, to halve the
+    number of small numpy calls that make up the cost of the loop.
+    """
+    rows, steps, _ = costs.shape
+    path = np.concatenate([costs[:, 0], costs[:, -1]])
+    total[:, 0] += path[:rows]
+    total[:, -1] += path[rows:]
+    current = np.empty_like(path)
+    for x_f in range(1, steps):
+        x_b = steps - 1 - x_f
+        floor = path.min(axis=1, keepdims=True)
+        current[:, 0], current[:, -1] = path[:, 1], path[:, -2]
+        np.minimum(path[:, :-2], path[:, 2:], out=current[:, 1:-1])
+        current += p1
+        np.minimum(current, path, out=current)
+        floor += p2
+        np.minimum(current, floor, out=current)
+        floor -= p2
+        current -= floor
+        current[:rows] += costs[:, x_f]
+        current[rows:] += costs[:, x_b]
+        total[:, x_f] += current[:rows]
+        total[:, x_b] += current[rows:]
+        path, current = current, path
 
 
 _NORM_RADIUS = 3  # px: the box of the local normalisation used by snapping
@@ -318,9 +371,10 @@ def _mirror(a: np.ndarray) -> np.ndarray:
 def _fill_occlusions(L: np.ndarray, R: np.ndarray, d: np.ndarray, cfg: RefineConfig,
                      threads: int) -> np.ndarray:
     """d with the pixels both tests call occluded given their row's background disparity."""
-    # The right view's map: d warped across, then refined as a left map of the mirrored
-    # pair (mirrored, the right view is the left one of a rectified pair).
-    mirrored = dataclasses.replace(cfg, occlusion=False)
+    # The right view's map: d warped across, then corrected by the band search as a left
+    # map of the mirrored pair (mirrored, the right view is the left one of a rectified
+    # pair). Its paths and snapping would cost as much again and change no decision here.
+    mirrored = dataclasses.replace(cfg, occlusion=False, snap=(), smooth_p2=0.0)
     prior = _mirror(_warp_to_right(d))
     d_right = _mirror(refine_disparity(_mirror(R), _mirror(L), prior, mirrored, threads)[0])
     xs, ys = _pixel_grid(d.shape)

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from model.data.evalsets import smooth_disparity_field, warp_to_right
-from model.refine import RefineConfig, _fill_from_row, _hidden, _warp_to_right, refine_disparity
+from model.refine import (
+    RefineConfig,
+    _fill_from_row,
+    _hidden,
+    _semi_global,
+    _warp_to_right,
+    refine_disparity,
+)
 
 
 def _textured(h: int, w: int, seed: int = 0) -> np.ndarray:
@@ -114,6 +121,32 @@ def test_row_fill_takes_the_smaller_nearest_value():
     np.testing.assert_array_equal(_fill_from_row(d, holes), [[3, 3, 3, 7, 7], d[1]])
 
 
+def _volume(best: np.ndarray, depth: float, labels: int = 9) -> np.ndarray:
+    """(rows, columns, labels) costs of 1 with a dip of `depth` at each pixel's best label."""
+    costs = np.ones(best.shape + (labels,), np.float32)
+    np.put_along_axis(costs, best[..., None], 1.0 - depth, axis=-1)
+    return costs
+
+
+def test_semi_global_paths_overrule_a_short_weak_dip_but_keep_a_real_change():
+    best = np.full((12, 60), 6)
+    costs = _volume(best, 0.5)
+    costs[:, 10:14, 2] = 0.45  # four pixels prefer label 2, weakly: noise
+    costs[:, 10:14, 6] = 0.50
+    best[:, 35:55] = 1  # twenty pixels are clearly on another surface
+    costs[:, 35:55] = _volume(best[:, 35:55], 0.5)
+    scores = _semi_global(costs, 0.1, 0.5)
+    assert (costs.argmin(-1)[:, 10:14] == 2).all()
+    assert (scores.argmin(-1)[:, 10:14] == 6).all()
+    np.testing.assert_array_equal(scores.argmin(-1)[:, 36:54], 1)  # the edges stay
+    np.testing.assert_array_equal(scores.argmin(-1)[:, 16:33], 6)
+
+
+def test_semi_global_without_penalties_is_four_times_the_cost():
+    costs = np.random.default_rng(0).random((7, 11, 5), dtype=np.float32)
+    np.testing.assert_allclose(_semi_global(costs, 0.0, 0.0), 4 * costs, rtol=1e-6)
+
+
 def test_keeps_the_prior_without_texture():
     flat = np.full((48, 96, 3), 128, np.uint8)
     prior = np.full((48, 96), 7.5, np.float32)
@@ -178,6 +211,8 @@ def test_grey_inputs_match_rgb(smooth_pair):
     (dict(snap_margin=-0.1), "snap_margin"),
     (dict(min_contrast=-1.0), "min_contrast"),
     (dict(occlusion_tol=0.0), "occlusion_tol"),
+    (dict(smooth_p1=0.6, smooth_p2=0.5), "smooth_p1 <= smooth_p2"),
+    (dict(smooth_p1=-0.1), "smooth_p1 <= smooth_p2"),
 ])
 def test_bad_settings(kwargs, message):
     with pytest.raises(ValueError, match=message):
