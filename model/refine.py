@@ -397,17 +397,17 @@ def _hidden(d: np.ndarray, tol: float = 0.5) -> np.ndarray:
 
 def _warp_to_right(d: np.ndarray) -> np.ndarray:
     """The left map seen from the right camera: each pixel moves to x - d, the nearest
-    (largest disparity) wins, and spots no pixel lands on take their row's background."""
+    (largest disparity) wins, and spots no pixel lands on take their row's background
+    (the left map's own values on a row where no pixel lands at all)."""
     h, w = d.shape
     target = np.rint(_pixel_grid(d.shape)[0] - d).astype(np.intp)
     inside = (target >= 0) & (target < w)
     rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
     out = np.full(d.shape, -np.inf, dtype=np.float32)
     np.maximum.at(out, (rows[inside], target[inside]), d[inside])
-    empty = ~np.isfinite(out)
-    if empty.all():
-        return d.copy()
-    return _fill_from_row(out, empty)
+    out = _fill_from_row(out, ~np.isfinite(out))
+    np.copyto(out, d, where=~np.isfinite(out))
+    return out
 
 
 def _fill_from_row(d: np.ndarray, holes: np.ndarray) -> np.ndarray:

@@ -113,6 +113,8 @@ def test_the_left_map_warped_right_keeps_the_nearest_surface():
     np.testing.assert_array_equal(right[0, 8:18], 12.0)  # the near surface, x - 12
     np.testing.assert_array_equal(right[0, 18:26], 4.0)  # uncovered: the background behind
     np.testing.assert_array_equal(right[0, :8], 4.0)
+    far = np.concatenate([d, np.full((1, 40), 50.0, np.float32)])  # lands off the image
+    np.testing.assert_array_equal(_warp_to_right(far), [right[0], far[1]])
 
 
 def test_row_fill_takes_the_smaller_nearest_value():
