@@ -373,10 +373,10 @@ def _fill_occlusions(L: np.ndarray, R: np.ndarray, d: np.ndarray, cfg: RefineCon
     """d with the pixels both tests call occluded given their row's background disparity."""
     # The right view's map: d warped across, then corrected by the band search as a left
     # map of the mirrored pair (mirrored, the right view is the left one of a rectified
-    # pair). Its paths and snapping would cost as much again and change no decision here.
-    mirrored = dataclasses.replace(cfg, occlusion=False, snap=(), smooth_p2=0.0)
+    # pair). Semi-global paths would cost as much again and change no decision here.
     prior = _mirror(_warp_to_right(d))
-    d_right = _mirror(refine_disparity(_mirror(R), _mirror(L), prior, mirrored, threads)[0])
+    no_paths = dataclasses.replace(cfg, smooth_p2=0.0)
+    d_right = _mirror(_band_search(_mirror(R), _mirror(L), prior, no_paths, threads))
     xs, ys = _pixel_grid(d.shape)
     x_right = xs - d
     seen = cv2.remap(d_right, x_right, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
