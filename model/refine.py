@@ -44,15 +44,21 @@ warped across and corrected by a band search of its own, disagrees with it by mo
 `occlusion_tol` px. It then takes the smaller of the nearest unoccluded disparities left
 and right of it on its row. Either test alone also flags pixels that are merely wrong.
 
+Textureless filling (`flat_std`) last gives each pixel whose matching window is flat (grey
+std below `flat_std`, about half a grey level: a saturated or uniformly painted area) the
+harmonic interpolation of the disparities around its flat region: no match exists there,
+and the network's guess, made from patches that see nothing either, was worse than the
+smoothest surface that meets the region's border.
+
 Corrections by the band search are bounded by `radius`; snapping only copies disparities
-present nearby. Errors of the network beyond both are not fixed. With `min_contrast` > 0,
-pixels whose window is flatter than that keep the prior. The uncertainty output stays the
-network's own. The filters run on row bands in threads, each with the rows it needs; the
+present nearby. Errors of the network beyond both are not fixed. The uncertainty output
+stays the network's own. The filters run on row bands in threads, each with the rows it needs; the
 semi-global paths run over the whole image. The band's costs are kept whole: memory is two
 float32 images per offset (17 at the defaults).
 
-The defaults were chosen on warped texture photographs of the training set and on
-synthetic scenes outside both the training and the benchmark seeds; the model card gives
+The defaults were chosen on warped texture photographs of the training set (also with flat
+ellipses painted on them) and on synthetic scenes outside both the training and the
+benchmark seeds; the model card gives
 the figures, and bench/default_model.py the effect on its sets.
 """
 
@@ -65,6 +71,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
 
 
 @dataclass(frozen=True)
@@ -81,8 +89,8 @@ class RefineConfig:
     snap_cost: float = 2.0  # truncation of the normalised grey difference
     snap_margin: float = 0.02  # aggregated cost a neighbour's disparity must gain to be taken
     snap_limit: float = 16.0  # px: the largest change a snap may make
-    min_contrast: float = 0.0  # grey std (0-1 scale) over the ZNCC window below which a
-    # pixel keeps its prior (0: off; flat pixels then inherit their surface's match)
+    flat_std: float = 0.002  # grey std (0-1 scale) over the ZNCC window below which a
+    # pixel has no texture to match and is interpolated from the pixels around it (0: off)
     occlusion: bool = True  # fill occluded pixels from the background beside them
     occlusion_tol: float = 2.0  # px of left-right disagreement an occluded pixel shows
 
@@ -104,8 +112,8 @@ class RefineConfig:
             raise ValueError(f"snap distances must be whole px >= 1, got {self.snap}")
         if not self.occlusion_tol > 0:
             raise ValueError(f"occlusion_tol must be > 0 px, got {self.occlusion_tol}")
-        if self.min_contrast < 0:
-            raise ValueError(f"min_contrast must be >= 0, got {self.min_contrast}")
+        if self.flat_std < 0:
+            raise ValueError(f"flat_std must be >= 0 (0: off), got {self.flat_std}")
         if not self.snap_cost > 0 or self.snap_margin < 0 or not self.snap_limit > 0:
             raise ValueError(f"snapping needs snap_cost > 0, snap_margin >= 0 and snap_limit > 0, "
                              f"got {self.snap_cost}, {self.snap_margin} and {self.snap_limit}")
@@ -140,20 +148,15 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
         raise ValueError(f"refinement needs the pair and the disparity at one size, got "
                          f"{L.shape}, {R.shape} and {d0.shape}")
     threads = threads or len(os.sched_getaffinity(0))
-    zr = config.window // 2
-    flat = None  # windows too flat to correct, which keep the prior (min_contrast > 0)
-    if config.min_contrast > 0:
-        flat = np.sqrt(_local_mean_var(L, zr)[1]) < config.min_contrast
     d = _band_search(L, R, d0, config, threads)
-    if flat is not None:  # before snapping too: flat pixels offer no candidates
-        np.copyto(d, d0, where=flat)
     if config.snap:
         halo = max(config.snap) + 2 * config.snap_radius + _NORM_RADIUS
         d = _in_bands(_snap_edges, halo, L, R, d, config, threads)
-        if flat is not None:
-            np.copyto(d, d0, where=flat)
     if config.occlusion:
         d = _fill_occlusions(L, R, d, config, threads)
+    if config.flat_std > 0:
+        flat = np.sqrt(_local_mean_var(L, config.window // 2)[1]) < config.flat_std
+        d = _harmonic_fill(d, flat)
     return d, d != d0
 
 
@@ -424,3 +427,41 @@ def _fill_from_row(d: np.ndarray, holes: np.ndarray) -> np.ndarray:
     fill = np.minimum(from_left, from_right)
     keep = ~holes | ~np.isfinite(fill)
     return np.where(keep, d, fill).astype(np.float32)
+
+
+def _harmonic_fill(d: np.ndarray, holes: np.ndarray) -> np.ndarray:
+    """d with the holes solved for Laplace's equation, the other pixels held fixed.
+
+    Each hole becomes the mean of its four neighbours (those inside the image), so a
+    textureless region takes the smoothest surface that meets the disparities along its
+    border. A region no fixed pixel borders (an image with no texture at all) keeps d.
+    """
+    count, labels = cv2.connectedComponents(holes.view(np.uint8), connectivity=4)
+    border = cv2.dilate((~holes).view(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
+    bordered = np.zeros(count, dtype=bool)
+    bordered[labels[holes & border.view(bool)]] = True
+    ys, xs = np.nonzero(holes & bordered[labels])
+    n = len(ys)
+    if n == 0:
+        return d
+    h, w = d.shape
+    index = np.full(d.shape, -1, dtype=np.int64)
+    index[ys, xs] = np.arange(n)
+    diagonal = np.zeros(n)
+    rhs = np.zeros(n)
+    rows, cols = [np.arange(n)], [np.arange(n)]
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        inside = np.flatnonzero((ys + dy >= 0) & (ys + dy < h) & (xs + dx >= 0) & (xs + dx < w))
+        ny, nx = ys[inside] + dy, xs[inside] + dx
+        diagonal[inside] += 1
+        neighbour = index[ny, nx]
+        free = neighbour >= 0
+        rows.append(inside[free])
+        cols.append(neighbour[free])
+        np.add.at(rhs, inside[~free], d[ny[~free], nx[~free]])
+    values = np.concatenate([diagonal] + [np.full(len(r), -1.0) for r in rows[1:]])
+    laplacian = scipy.sparse.csc_matrix((values, (np.concatenate(rows), np.concatenate(cols))),
+                                        shape=(n, n))
+    out = d.copy()
+    out[ys, xs] = scipy.sparse.linalg.spsolve(laplacian, rhs, permc_spec="MMD_AT_PLUS_A")
+    return out

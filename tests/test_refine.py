@@ -11,6 +11,7 @@ from model.data.evalsets import smooth_disparity_field, warp_to_right
 from model.refine import (
     RefineConfig,
     _fill_from_row,
+    _harmonic_fill,
     _hidden,
     _semi_global,
     _warp_to_right,
@@ -157,18 +158,45 @@ def test_keeps_the_prior_without_texture():
     np.testing.assert_array_equal(refined, prior)
 
 
-def test_min_contrast_keeps_the_prior_on_a_flat_patch(smooth_pair):
-    left, right, field, _ = smooth_pair
+def test_a_textureless_patch_is_interpolated_from_its_border(smooth_pair):
+    left, _, field, _ = smooth_pair
     left = left.copy()
-    left[30:70, 60:120] = 0  # saturated black: nothing of its own to match
-    prior = field + 1.0
+    left[30:70, 60:120] = 0  # saturated black on the surface: nothing of its own to match
+    right, _ = warp_to_right(left, field)
     flat = np.zeros(field.shape, bool)
     flat[33:67, 63:117] = True  # whole 7x7 windows inside the patch
-    inherited, _ = refine_disparity(left, right, prior)
-    kept, _ = refine_disparity(left, right, prior, RefineConfig(min_contrast=0.002))
-    assert (inherited[flat] != prior[flat]).mean() > 0.5  # off, the patch takes its
-    np.testing.assert_array_equal(kept[flat], prior[flat])  # neighbours' correction
-    assert (kept == inherited)[~flat].mean() > 0.95  # elsewhere the gate changes little
+    yy, xx = np.mgrid[:96, :160]
+    guess = 4.0 * np.exp(-((yy - 50) ** 2 + (xx - 90) ** 2) / 300.0)  # the network's guess
+    prior = (field + 1.0 + guess).astype(np.float32)
+    filled, _ = refine_disparity(left, right, prior)
+    kept, _ = refine_disparity(left, right, prior, RefineConfig(flat_std=0.0))
+    assert np.abs(kept - field)[flat].mean() > 1.0  # off, the band search cannot correct it
+    assert np.abs(filled - field)[flat].mean() < 0.4  # on, the smooth field comes back
+    np.testing.assert_array_equal(filled[~flat], kept[~flat])  # it touches nothing else
+
+
+def test_harmonic_fill_solves_laplaces_equation():
+    yy, xx = np.mgrid[:40, :60].astype(np.float32)
+    plane = 3.0 + 0.25 * xx - 0.1 * yy  # a plane is harmonic: it must come back exactly
+    holes = np.zeros(plane.shape, bool)
+    holes[5:30, 10:50] = True
+    filled = _harmonic_fill(np.where(holes, 0.0, plane).astype(np.float32), holes)
+    np.testing.assert_allclose(filled, plane, atol=1e-4)
+    holes[:, 55:] = True  # and a region reaching the image's edge, where the slope is 0
+    bumpy = np.random.default_rng(0).normal(size=plane.shape).astype(np.float32)
+    filled = _harmonic_fill(bumpy, holes)
+    mean4 = (np.roll(filled, 1, 0) + np.roll(filled, -1, 0) + np.roll(filled, 1, 1)
+             + np.roll(filled, -1, 1)) / 4
+    np.testing.assert_allclose(filled[6:29, 11:49], mean4[6:29, 11:49], atol=1e-4)
+    np.testing.assert_allclose(filled[1:-1, 56:-1], mean4[1:-1, 56:-1], atol=1e-4)
+    np.testing.assert_allclose(filled[1:-1, -1], (filled[:-2, -1] + filled[2:, -1]  # the
+                                                  + filled[1:-1, -2]) / 3, atol=1e-4)  # 3 it has
+    np.testing.assert_array_equal(filled[~holes], bumpy[~holes])
+
+
+def test_harmonic_fill_keeps_a_region_with_no_border():
+    d = np.random.default_rng(1).normal(size=(20, 30)).astype(np.float32)
+    np.testing.assert_array_equal(_harmonic_fill(d, np.ones(d.shape, bool)), d)
 
 
 def test_the_band_search_stays_inside_the_band(smooth_pair):
@@ -211,7 +239,7 @@ def test_grey_inputs_match_rgb(smooth_pair):
     (dict(filter_eps=0.0), "filter_eps"),
     (dict(snap=(2.5,)), "whole px"),
     (dict(snap_margin=-0.1), "snap_margin"),
-    (dict(min_contrast=-1.0), "min_contrast"),
+    (dict(flat_std=-1.0), "flat_std"),
     (dict(occlusion_tol=0.0), "occlusion_tol"),
     (dict(smooth_p1=0.6, smooth_p2=0.5), "smooth_p1 <= smooth_p2"),
     (dict(smooth_p1=-0.1), "smooth_p1 <= smooth_p2"),
