@@ -25,10 +25,11 @@ def fill_row_holes(disparity: np.ndarray) -> np.ndarray:
     return out
 
 
-def sgbm(left: np.ndarray, right: np.ndarray, max_disparity: float = 128.0) -> np.ndarray:
+def sgbm_raw(left: np.ndarray, right: np.ndarray, max_disparity: float = 128.0) -> np.ndarray:
     """SGBM 3-way, block 3, P1 = 8*3*9, P2 = 32*3*9, uniqueness 10, speckle 100 / 2.
 
-    left, right: (H, W, 3) uint8 RGB. Returns (H, W) float32 px with holes filled.
+    left, right: (H, W, 3) uint8 RGB or (H, W) uint8 grey. Returns (H, W) float32 px, NaN
+    where SGBM found no unique match.
     """
     num = int(16 * np.ceil(max(16.0, max_disparity * 1.1) / 16))
     num = max(16, min(num, 16 * ((left.shape[1] - 1) // 16)))  # must stay below the width
@@ -36,6 +37,12 @@ def sgbm(left: np.ndarray, right: np.ndarray, max_disparity: float = 128.0) -> n
         minDisparity=0, numDisparities=num, blockSize=3, P1=8 * 3 * 9, P2=32 * 3 * 9,
         uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
         mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-    raw = matcher.compute(cv2.cvtColor(left, cv2.COLOR_RGB2BGR),
-                          cv2.cvtColor(right, cv2.COLOR_RGB2BGR)).astype(np.float32) / 16
-    return fill_row_holes(np.where(raw > 0, raw, np.nan)).astype(np.float32)
+    if left.ndim == 3:
+        left, right = (cv2.cvtColor(v, cv2.COLOR_RGB2BGR) for v in (left, right))
+    raw = matcher.compute(left, right).astype(np.float32) / 16
+    return np.where(raw > 0, raw, np.nan).astype(np.float32)
+
+
+def sgbm(left: np.ndarray, right: np.ndarray, max_disparity: float = 128.0) -> np.ndarray:
+    """sgbm_raw with its holes filled from the nearest valid neighbours on the row."""
+    return fill_row_holes(sgbm_raw(left, right, max_disparity)).astype(np.float32)

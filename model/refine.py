@@ -3,7 +3,8 @@
 The network reads 16x16 patches and its DPT head upsamples their features, so a small
 model's disparity is right to a pixel or two on smooth surfaces but loose below that, and
 blurred across depth edges, where its patches straddle two surfaces. Refinement keeps the
-network's answer as a prior and corrects it in three steps. The first two aggregate
+network's answer as a prior and corrects it in five steps: band search, fusion, edge
+snapping, occlusion filling and textureless filling. The matching steps aggregate
 matching costs with a guided filter (He et al.) whose guide is the left grey image: a
 pixel borrows evidence from neighbours of its own brightness, so the two sides of an edge
 do not mix, and weakly textured pixels inherit the matches of their surface.
@@ -25,6 +26,10 @@ Band search, a cost-volume filter (Hosni et al.) whose labels are offsets from t
    beside it. A pixel keeps its disparity where that optimum is on the edge of the band
    (the true match may lie outside it), where the cost has no proper minimum (no texture
    at all) or where the match leaves the right image.
+
+Fusion (`fuse`) then gives the pixels the network missed by more than the band a second
+chance: OpenCV's SGBM searches the whole range, and a band search around its disparity
+offers each pixel a second candidate, taken where its guided cost is lower by `fuse_margin`.
 
 Offsets spread a smooth error's correction over a surface, but not across a blurred depth
 edge, where the error itself jumps. Edge snapping then lets each pixel take the disparity
@@ -51,10 +56,11 @@ and the network's guess, made from patches that see nothing either, was worse th
 smoothest surface that meets the region's border.
 
 Corrections by the band search are bounded by `radius`; snapping only copies disparities
-present nearby. Errors of the network beyond both are not fixed. The uncertainty output
+present nearby. Errors of the network beyond both are fixed only where SGBM's candidate
+matches better. The uncertainty output
 stays the network's own. The filters run on row bands in threads, each with the rows it needs; the
 semi-global paths run over the whole image. The band's costs are kept whole: memory is two
-float32 images per offset (17 at the defaults).
+float32 images per offset (17 at the defaults), twice over with fusion.
 
 The defaults were chosen on warped texture photographs of the training set (also with flat
 ellipses painted on them) and on synthetic scenes outside both the training and the
@@ -74,6 +80,8 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
+from .baselines import sgbm_raw
+
 
 @dataclass(frozen=True)
 class RefineConfig:
@@ -91,6 +99,8 @@ class RefineConfig:
     snap_limit: float = 16.0  # px: the largest change a snap may make
     flat_std: float = 0.002  # grey std (0-1 scale) over the ZNCC window below which a
     # pixel has no texture to match and is interpolated from the pixels around it (0: off)
+    fuse: bool = True  # also search around SGBM's disparity and keep the better match
+    fuse_margin: float = 0.2  # aggregated cost SGBM's match must gain to be taken
     occlusion: bool = True  # fill occluded pixels from the background beside them
     occlusion_tol: float = 2.0  # px of left-right disagreement an occluded pixel shows
 
@@ -112,6 +122,8 @@ class RefineConfig:
             raise ValueError(f"snap distances must be whole px >= 1, got {self.snap}")
         if not self.occlusion_tol > 0:
             raise ValueError(f"occlusion_tol must be > 0 px, got {self.occlusion_tol}")
+        if self.fuse_margin < 0:
+            raise ValueError(f"fuse_margin must be >= 0, got {self.fuse_margin}")
         if self.flat_std < 0:
             raise ValueError(f"flat_std must be >= 0 (0: off), got {self.flat_std}")
         if not self.snap_cost > 0 or self.snap_margin < 0 or not self.snap_limit > 0:
@@ -148,7 +160,10 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
         raise ValueError(f"refinement needs the pair and the disparity at one size, got "
                          f"{L.shape}, {R.shape} and {d0.shape}")
     threads = threads or len(os.sched_getaffinity(0))
-    d = _band_search(L, R, d0, config, threads)
+    d, cost = _band_search(L, R, d0, config, threads)
+    if config.fuse:
+        d = _fuse_classical(np.asarray(left), np.asarray(right), L, R, d0, d, cost, config,
+                            threads)
     if config.snap:
         halo = max(config.snap) + 2 * config.snap_radius + _NORM_RADIUS
         d = _in_bands(_snap_edges, halo, L, R, d, config, threads)
@@ -264,9 +279,10 @@ def _band_costs(L: np.ndarray, R: np.ndarray, d0: np.ndarray, cfg: RefineConfig)
 
 
 def _band_search(L: np.ndarray, R: np.ndarray, d0: np.ndarray, cfg: RefineConfig,
-                 threads: int = 1) -> np.ndarray:
+                 threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The best offset from d0 in the band, by guided-filtered 1 - ZNCC (summed along four
-    semi-global paths when `smooth_p2` > 0), refined below a step by a parabola."""
+    semi-global paths when `smooth_p2` > 0), refined below a step by a parabola; and the
+    guided-filtered cost of that offset (inf where the pixel kept d0)."""
     costs = _in_bands(_band_costs, cfg.window // 2 + 2 * cfg.filter_radius, L, R, d0, cfg, threads)
     scores = costs
     if cfg.smooth_p2 > 0:
@@ -280,7 +296,27 @@ def _band_search(L: np.ndarray, R: np.ndarray, d0: np.ndarray, cfg: RefineConfig
     delta = np.where(peaked, 0.5 * (c_minus - c_plus) / np.where(peaked, curvature, 1.0), 0.0)
     refined = d0 + offsets[best] + np.clip(delta, -0.5, 0.5) * cfg.step
     accepted = peaked & (_pixel_grid(d0.shape)[0] - refined >= 0)
-    return np.where(accepted, refined, d0).astype(np.float32)
+    cost = np.where(accepted, np.take_along_axis(costs, best[..., None], -1)[..., 0], np.inf)
+    return np.where(accepted, refined, d0).astype(np.float32), cost
+
+
+def _fuse_classical(left: np.ndarray, right: np.ndarray, L: np.ndarray, R: np.ndarray,
+                    d0: np.ndarray, d: np.ndarray, cost: np.ndarray, cfg: RefineConfig,
+                    threads: int) -> np.ndarray:
+    """d, with the pixels where a band search around SGBM's disparity matches better.
+
+    SGBM searches the whole disparity range, so it finds matches the network missed by
+    more than the band; its answers are only candidates, each band-searched like the
+    network's and taken where its guided cost is lower by `fuse_margin` and it differs by
+    more than a pixel. Pixels SGBM left without a unique match offer nothing.
+    """
+    classical = sgbm_raw(left, right, 1.25 * float(d0.max()) + 8.0)
+    valid = np.isfinite(classical)
+    if not valid.any():
+        return d
+    candidate, candidate_cost = _band_search(L, R, np.where(valid, classical, d0), cfg, threads)
+    better = valid & (candidate_cost < cost - cfg.fuse_margin) & (np.abs(candidate - d) > 1.0)
+    return np.where(better, candidate, d)
 
 
 def _semi_global(costs: np.ndarray, p1: float, p2: float) -> np.ndarray:
@@ -379,7 +415,7 @@ def _fill_occlusions(L: np.ndarray, R: np.ndarray, d: np.ndarray, cfg: RefineCon
     # pair). Semi-global paths would cost as much again and change no decision here.
     prior = _mirror(_warp_to_right(d))
     no_paths = dataclasses.replace(cfg, smooth_p2=0.0)
-    d_right = _mirror(_band_search(_mirror(R), _mirror(L), prior, no_paths, threads))
+    d_right = _mirror(_band_search(_mirror(R), _mirror(L), prior, no_paths, threads)[0])
     xs, ys = _pixel_grid(d.shape)
     x_right = xs - d
     seen = cv2.remap(d_right, x_right, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,

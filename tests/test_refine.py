@@ -90,8 +90,8 @@ def test_fills_the_occluded_strip_from_the_background(edge_pair):
     strip = ~visible & (np.arange(truth.shape[1]) - truth >= 0)  # hidden by the square
     assert strip[28:68, 68:80].all() and strip.sum() == 40 * 12
     prior = cv2.blur(truth, (9, 9)) + 0.4
-    kept, _ = refine_disparity(left, right, prior, RefineConfig(occlusion=False))
-    filled, _ = refine_disparity(left, right, prior)
+    kept, _ = refine_disparity(left, right, prior, RefineConfig(occlusion=False, fuse=False))
+    filled, _ = refine_disparity(left, right, prior, RefineConfig(fuse=False))
     strip_error = np.abs(filled - truth)[strip].mean()
     assert strip_error < 0.85 * np.abs(kept - truth)[strip].mean()
     assert (np.abs(filled - truth)[strip] <= 1).mean() > 0.55
@@ -201,10 +201,26 @@ def test_harmonic_fill_keeps_a_region_with_no_border():
 
 def test_the_band_search_stays_inside_the_band(smooth_pair):
     left, right, field, _ = smooth_pair
-    cfg = RefineConfig(radius=2.0, snap=(), occlusion=False)
+    cfg = RefineConfig(radius=2.0, snap=(), occlusion=False, fuse=False)
     prior = field + 6.0  # the truth lies outside the band: it is neither found nor faked
     refined, _ = refine_disparity(left, right, prior, cfg)
     assert np.abs(refined - prior).max() <= cfg.radius - cfg.step / 2 + 1e-5
+
+
+def test_fusion_finds_the_matches_beyond_the_band(smooth_pair):
+    left, right, field, valid = smooth_pair
+    prior = field.copy()
+    prior[20:70, 70:140] += 12.0  # a gross error, beyond the 8 px band
+    inner = valid.copy()
+    inner[:, :40] = False
+    region = np.zeros(field.shape, bool)
+    region[25:65, 75:135] = True
+    fused, _ = refine_disparity(left, right, prior)
+    banded, _ = refine_disparity(left, right, prior, RefineConfig(fuse=False))
+    assert (np.abs(banded - field)[region] > 3).mean() > 0.6  # mostly beyond its reach
+    assert (np.abs(fused - field)[region] < 1).mean() > 0.9  # SGBM's candidates reach it
+    assert np.abs(fused - field)[inner & ~region].mean() <= (
+        np.abs(banded - field)[inner & ~region].mean() + 0.02)  # and cost nothing elsewhere
 
 
 def test_snapping_only_takes_a_neighbours_disparity(edge_pair):
@@ -241,6 +257,7 @@ def test_grey_inputs_match_rgb(smooth_pair):
     (dict(snap_margin=-0.1), "snap_margin"),
     (dict(flat_std=-1.0), "flat_std"),
     (dict(occlusion_tol=0.0), "occlusion_tol"),
+    (dict(fuse_margin=-0.1), "fuse_margin"),
     (dict(smooth_p1=0.6, smooth_p2=0.5), "smooth_p1 <= smooth_p2"),
     (dict(smooth_p1=-0.1), "smooth_p1 <= smooth_p2"),
 ])
