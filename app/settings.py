@@ -40,7 +40,7 @@ class Settings(BaseSettings):
     refine: bool = Field(
         False,
         description="Default for the refine option: refine the disparity by edge-aware "
-        "local matching (model.refine; ~0.6 s per 741x500 pair on 2 CPU cores).",
+        "local matching (model.refine; ~1 s per 741x500 pair on 2 CPU cores).",
     )
     max_side: int | None = Field(None, ge=32, description="Default cap on the long image side.")
     tile_size: tuple[int, int] | None = Field(

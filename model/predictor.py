@@ -98,11 +98,12 @@ class Predictor:
             weights are frozen at that first call: build a new Predictor after changing them.
         refine: correct the network's disparity by edge-aware local matching at the input
             resolution (`model.refine`: a guided-filter search of +-8 px around it along
-            semi-global paths, edge snapping, then occlusion filling; about 0.6 s per
-            741x500 pair on 2 cores). With the default model it cuts the error on warped
-            real photographs by two thirds and Motorcycle's bad@2 by half
-            (`bench/default_model.py`); the uncertainty stays the network's. Off by
-            default: the output is then UniTT's own.
+            semi-global paths, fusion with SGBM's full-range matches, edge snapping,
+            occlusion and textureless filling; about 1 s per 741x500 pair on 2 cores).
+            With the default model it cuts the error on warped real photographs by two
+            thirds and Motorcycle's bad@2 by half (`bench/default_model.py`); the
+            uncertainty stays the network's. Off by default: the output is then UniTT's
+            own.
         refine_config: the refinement's band, windows, filters, paths, snapping and
             occlusion test.
         pad_rows: rows mirrored above and below the image before tiling (0: off, 16 is one
