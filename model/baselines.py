@@ -29,8 +29,11 @@ def sgbm_raw(left: np.ndarray, right: np.ndarray, max_disparity: float = 128.0) 
     """SGBM 3-way, block 3, P1 = 8*3*9, P2 = 32*3*9, uniqueness 10, speckle 100 / 2.
 
     left, right: (H, W, 3) uint8 RGB or (H, W) uint8 grey. Returns (H, W) float32 px, NaN
-    where SGBM found no unique match.
+    where SGBM found no unique match (everywhere on an image 16 px wide or less, narrower
+    than SGBM's smallest search range).
     """
+    if left.shape[1] <= 16:
+        return np.full(left.shape[:2], np.nan, dtype=np.float32)
     num = int(16 * np.ceil(max(16.0, max_disparity * 1.1) / 16))
     num = max(16, min(num, 16 * ((left.shape[1] - 1) // 16)))  # must stay below the width
     matcher = cv2.StereoSGBM_create(

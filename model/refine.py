@@ -154,6 +154,10 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
         OpenCV release the GIL and each band's filters are single-threaded, so two bands
         on two cores take little more than half the time of one.
     """
+    left, right = np.asarray(left), np.asarray(right)
+    if left.dtype != np.uint8 or right.dtype != np.uint8:
+        raise ValueError(f"refinement needs uint8 views (0-255), got {left.dtype} and "
+                         f"{right.dtype}")
     L, R = grey(left), grey(right)
     d0 = np.asarray(disparity, dtype=np.float32)
     if L.shape != R.shape or L.shape != d0.shape:
@@ -162,8 +166,7 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
     threads = threads or len(os.sched_getaffinity(0))
     d, cost = _band_search(L, R, d0, config, threads)
     if config.fuse:
-        d = _fuse_classical(np.asarray(left), np.asarray(right), L, R, d0, d, cost, config,
-                            threads)
+        d = _fuse_classical(left, right, L, R, d0, d, cost, config, threads)
     if config.snap:
         halo = max(config.snap) + 2 * config.snap_radius + _NORM_RADIUS
         d = _in_bands(_snap_edges, halo, L, R, d, config, threads)

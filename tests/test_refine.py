@@ -223,6 +223,14 @@ def test_fusion_finds_the_matches_beyond_the_band(smooth_pair):
         np.abs(banded - field)[inner & ~region].mean() + 0.02)  # and cost nothing elsewhere
 
 
+@pytest.mark.parametrize("shape", [(8, 12), (40, 1), (3, 3), (1, 40)])
+def test_refines_images_smaller_than_its_windows(shape):
+    left = np.random.default_rng(0).integers(0, 256, shape + (3,), dtype=np.uint8)
+    prior = np.full(shape, 2.0, np.float32)
+    refined, _ = refine_disparity(left, np.roll(left, -2, axis=1), prior)
+    assert refined.shape == shape and np.isfinite(refined).all()
+
+
 def test_snapping_only_takes_a_neighbours_disparity(edge_pair):
     left, right, truth, _ = edge_pair
     prior = cv2.blur(truth, (9, 9))
@@ -270,6 +278,12 @@ def test_sizes_must_agree():
     img = np.zeros((32, 64, 3), np.uint8)
     with pytest.raises(ValueError, match="one size"):
         refine_disparity(img, img, np.zeros((32, 60), np.float32))
+
+
+def test_views_must_be_uint8():
+    img = np.zeros((32, 64, 3), np.uint8)
+    with pytest.raises(ValueError, match="uint8 views"):
+        refine_disparity(img.astype(np.float32), img, np.zeros((32, 64), np.float32))
 
 
 def test_offsets_cover_the_band_symmetrically():
