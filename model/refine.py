@@ -57,15 +57,15 @@ smoothest surface that meets the region's border.
 
 Corrections by the band search are bounded by `radius`; snapping only copies disparities
 present nearby. Errors of the network beyond both are fixed only where SGBM's candidate
-matches better. The uncertainty output
-stays the network's own. The filters run on row bands in threads, each with the rows it needs; the
-semi-global paths run over the whole image. The band's costs are kept whole: memory is two
-float32 images per offset (17 at the defaults), twice over with fusion.
+matches better. The uncertainty output stays the network's own. The filters run on row
+bands in threads, each with the rows it needs; the semi-global paths run over the whole
+image. The band's costs are kept whole: memory is two float32 images per offset (17 at
+the defaults), twice over with fusion.
 
 The defaults were chosen on warped texture photographs of the training set (also with flat
 ellipses painted on them) and on synthetic scenes outside both the training and the
-benchmark seeds; the model card gives
-the figures, and bench/default_model.py the effect on its sets.
+benchmark seeds; the model card gives the figures, and bench/default_model.py the effect
+on its sets.
 """
 
 from __future__ import annotations
@@ -468,18 +468,25 @@ def _fill_from_row(d: np.ndarray, holes: np.ndarray) -> np.ndarray:
     return np.where(keep, d, fill).astype(np.float32)
 
 
+_DIRECT_SOLVE_LIMIT = 100_000  # unknowns solved directly; above, coarse to fine
+
+
 def _harmonic_fill(d: np.ndarray, holes: np.ndarray) -> np.ndarray:
     """d with the holes solved for Laplace's equation, the other pixels held fixed.
 
     Each hole becomes the mean of its four neighbours (those inside the image), so a
     textureless region takes the smoothest surface that meets the disparities along its
     border. A region no fixed pixel borders (an image with no texture at all) keeps d.
+    Up to `_DIRECT_SOLVE_LIMIT` holes the sparse system is solved directly (0.2 s for
+    54,000); beyond, where a direct solve's time and memory grow fast (13 s and 1.7 GB for
+    a million), the half-resolution problem's answer starts conjugate gradients.
     """
     count, labels = cv2.connectedComponents(holes.view(np.uint8), connectivity=4)
     border = cv2.dilate((~holes).view(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
     bordered = np.zeros(count, dtype=bool)
     bordered[labels[holes & border.view(bool)]] = True
-    ys, xs = np.nonzero(holes & bordered[labels])
+    holes = holes & bordered[labels]
+    ys, xs = np.nonzero(holes)
     n = len(ys)
     if n == 0:
         return d
@@ -497,10 +504,27 @@ def _harmonic_fill(d: np.ndarray, holes: np.ndarray) -> np.ndarray:
         free = neighbour >= 0
         rows.append(inside[free])
         cols.append(neighbour[free])
-        np.add.at(rhs, inside[~free], d[ny[~free], nx[~free]])
+        rhs += np.bincount(inside[~free], weights=d[ny[~free], nx[~free]], minlength=n)
     values = np.concatenate([diagonal] + [np.full(len(r), -1.0) for r in rows[1:]])
-    laplacian = scipy.sparse.csc_matrix((values, (np.concatenate(rows), np.concatenate(cols))),
+    laplacian = scipy.sparse.coo_matrix((values, (np.concatenate(rows), np.concatenate(cols))),
                                         shape=(n, n))
     out = d.copy()
-    out[ys, xs] = scipy.sparse.linalg.spsolve(laplacian, rhs, permc_spec="MMD_AT_PLUS_A")
+    if n <= _DIRECT_SOLVE_LIMIT:
+        out[ys, xs] = scipy.sparse.linalg.spsolve(laplacian.tocsc(), rhs,
+                                                  permc_spec="MMD_AT_PLUS_A")
+        return out
+    start = cv2.resize(_harmonic_fill(*_halved(d, holes)), (w, h), interpolation=cv2.INTER_LINEAR)
+    out[ys, xs], _ = scipy.sparse.linalg.cg(laplacian.tocsr(), rhs, x0=start[ys, xs].astype(float),
+                                            rtol=1e-4, maxiter=40)
     return out
+
+
+def _halved(d: np.ndarray, holes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The problem at half resolution: a coarse pixel is a hole where its whole 2x2 block
+    is, and otherwise holds the mean of the block's fixed values."""
+    size = ((d.shape[1] + 1) // 2, (d.shape[0] + 1) // 2)
+    weight = cv2.resize((~holes).astype(np.float32), size, interpolation=cv2.INTER_AREA)
+    fixed_values = np.where(holes, 0.0, d).astype(np.float32)
+    total = cv2.resize(fixed_values, size, interpolation=cv2.INTER_AREA)
+    coarse_holes = weight == 0
+    return (total / np.where(coarse_holes, 1.0, weight)).astype(np.float32), coarse_holes

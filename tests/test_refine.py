@@ -194,6 +194,20 @@ def test_harmonic_fill_solves_laplaces_equation():
     np.testing.assert_array_equal(filled[~holes], bumpy[~holes])
 
 
+def test_harmonic_fill_of_many_holes_goes_coarse_to_fine(monkeypatch):
+    rng = np.random.default_rng(2)
+    yy, xx = np.mgrid[:80, :120]
+    d = (rng.normal(size=yy.shape) + 0.05 * xx).astype(np.float32)
+    holes = np.zeros(d.shape, bool)
+    holes[5:75, 10:110] = True
+    holes[30:40, :60] = True  # a region reaching the image's edge
+    direct = _harmonic_fill(d, holes)
+    monkeypatch.setattr("model.refine._DIRECT_SOLVE_LIMIT", 500)  # 4 levels down, then up
+    staged = _harmonic_fill(d, holes)
+    assert np.abs(staged - direct).max() < 0.05 and np.abs(staged - direct).mean() < 0.01
+    np.testing.assert_array_equal(staged[~holes], d[~holes])
+
+
 def test_harmonic_fill_keeps_a_region_with_no_border():
     d = np.random.default_rng(1).normal(size=(20, 30)).astype(np.float32)
     np.testing.assert_array_equal(_harmonic_fill(d, np.ones(d.shape, bool)), d)
