@@ -202,7 +202,7 @@ def test_harmonic_fill_of_many_holes_goes_coarse_to_fine(monkeypatch):
     holes[5:75, 10:110] = True
     holes[30:40, :60] = True  # a region reaching the image's edge
     direct = _harmonic_fill(d, holes)
-    monkeypatch.setattr("model.refine._DIRECT_SOLVE_LIMIT", 500)  # 4 levels down, then up
+    monkeypatch.setattr("model.refine._DIRECT_SOLVE_LIMIT", 500)  # 2 levels down, then up
     staged = _harmonic_fill(d, holes)
     assert np.abs(staged - direct).max() < 0.05 and np.abs(staged - direct).mean() < 0.01
     np.testing.assert_array_equal(staged[~holes], d[~holes])
