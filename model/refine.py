@@ -53,7 +53,10 @@ Textureless filling (`flat_std`) last gives each pixel whose matching window is 
 std below `flat_std`, about half a grey level: a saturated or uniformly painted area) the
 harmonic interpolation of the disparities around its flat region: no match exists there,
 and the network's guess, made from patches that see nothing either, was worse than the
-smoothest surface that meets the region's border.
+smoothest surface that meets the region's border. That surface is right where the flat area
+lies on the surfaces around it (a shadow, a patch of paint); a flat background seen past a
+nearer object's edge (a clear sky) takes some of that object's disparity, which no
+matching could tell apart either.
 
 Corrections by the band search are bounded by `radius`; snapping only copies disparities
 present nearby. Errors of the network beyond both are fixed only where SGBM's candidate
