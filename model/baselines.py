@@ -35,7 +35,7 @@ def sgbm_raw(left: np.ndarray, right: np.ndarray, max_disparity: float = 128.0) 
     if left.shape[1] <= 16:
         return np.full(left.shape[:2], np.nan, dtype=np.float32)
     num = int(16 * np.ceil(max(16.0, max_disparity * 1.1) / 16))
-    num = max(16, min(num, 16 * ((left.shape[1] - 1) // 16)))  # must stay below the width
+    num = min(num, 16 * ((left.shape[1] - 1) // 16))  # must stay below the width
     matcher = cv2.StereoSGBM_create(
         minDisparity=0, numDisparities=num, blockSize=3, P1=8 * 3 * 9, P2=32 * 3 * 9,
         uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,

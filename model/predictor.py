@@ -104,8 +104,8 @@ class Predictor:
             thirds and Motorcycle's bad@2 by half (`bench/default_model.py`); the
             uncertainty stays the network's. Off by default: the output is then UniTT's
             own.
-        refine_config: the refinement's band, windows, filters, paths, snapping and
-            occlusion test.
+        refine_config: the refinement's band, windows, filters, paths, fusion, snapping,
+            occlusion test and textureless filling.
         pad_rows: rows mirrored above and below the image before tiling (0: off, 16 is one
             patch). Epipolar rows stay rows, so the mirror is a valid stereo continuation,
             and the image's top and bottom rows no longer sit on a tile's edge, where the

@@ -80,8 +80,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import scipy.sparse
-import scipy.sparse.linalg
 
 from .baselines import sgbm_raw
 
@@ -484,6 +482,9 @@ def _harmonic_fill(d: np.ndarray, holes: np.ndarray) -> np.ndarray:
     54,000); beyond, where a direct solve's time and memory grow fast (13 s and 1.7 GB for
     a million), the half-resolution problem's answer starts conjugate gradients.
     """
+    import scipy.sparse  # here, not at the top: 0.3 s that every other import would pay
+    import scipy.sparse.linalg
+
     count, labels = cv2.connectedComponents(holes.view(np.uint8), connectivity=4)
     border = cv2.dilate((~holes).view(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
     bordered = np.zeros(count, dtype=bool)
