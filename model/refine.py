@@ -4,10 +4,10 @@ The network reads 16x16 patches and its DPT head upsamples their features, so a 
 model's disparity is right to a pixel or two on smooth surfaces but loose below that, and
 blurred across depth edges, where its patches straddle two surfaces. Refinement keeps the
 network's answer as a prior and corrects it in five steps: band search, fusion, edge
-snapping, occlusion filling and textureless filling. The matching steps aggregate
-matching costs with a guided filter (He et al.) whose guide is the left grey image: a
-pixel borrows evidence from neighbours of its own brightness, so the two sides of an edge
-do not mix, and weakly textured pixels inherit the matches of their surface.
+snapping, occlusion filling and textureless filling. The matching steps aggregate matching
+costs with a guided filter (He et al.) whose guide is the left grey image: a pixel borrows
+evidence from neighbours of its own brightness, so the two sides of an edge do not mix,
+and weakly textured pixels inherit the matches of their surface.
 
 Band search, a cost-volume filter (Hosni et al.) whose labels are offsets from the prior:
 
@@ -39,7 +39,11 @@ disparity map, so shifted, explains the pair better around the pixel, by at leas
 difference of the two views' locally normalised grey values (each view normalised in its
 own geometry, so a map whose values jump is not penalised for it), truncated at
 `snap_cost` and aggregated over a (2 `snap_radius` + 1)^2 guided box. A pixel on the wrong
-side of an edge finds the surface it belongs to one or two neighbours away.
+side of an edge finds the surface it belongs to one or two neighbours away. By default
+(`snap_farther`) a pixel only takes a smaller disparity than its own: the network's blur
+and window matching both spread the nearer surface over the farther one beside it, while
+the converse move is the one occluded pixels fall for, as any nearby disparity may match
+where no true match exists; on the tuning sets the nearer moves cost more than they fixed.
 
 Occlusion filling (`occlusion`) last gives the pixels the right camera cannot see the
 disparity of the background beside them, as no matching can. A pixel is taken as occluded
@@ -67,8 +71,8 @@ the defaults), twice over with fusion.
 
 The defaults were chosen on warped texture photographs of the training set (also with flat
 ellipses painted on them) and on synthetic scenes outside both the training and the
-benchmark seeds; the model card gives the figures, and bench/default_model.py the effect
-on its sets.
+benchmark seeds (also cluttered ones: many thin objects and lattices, photo textures); the
+model card gives the figures, and bench/default_model.py the effect on its sets.
 """
 
 from __future__ import annotations
@@ -94,6 +98,7 @@ class RefineConfig:
     smooth_p1: float = 0.1  # semi-global penalty of a one-step disparity change, in cost
     smooth_p2: float = 0.5  # ... and of a larger one (0: no semi-global paths)
     snap: tuple[int, ...] = (4, 8)  # px to the neighbours whose disparity is tried; () off
+    snap_farther: bool = True  # take only a neighbour's smaller (farther) disparity
     snap_radius: int = 7  # guided-filter box radius of edge snapping, px
     snap_cost: float = 2.0  # truncation of the normalised grey difference
     snap_margin: float = 0.02  # aggregated cost a neighbour's disparity must gain to be taken
@@ -402,6 +407,8 @@ def _snap_edges(L: np.ndarray, R: np.ndarray, d: np.ndarray, cfg: RefineConfig) 
             candidate = _shifted(d, dy, dx)
             c = cost(candidate)
             better = (c < lowest - cfg.snap_margin) & (np.abs(candidate - d) <= cfg.snap_limit)
+            if cfg.snap_farther:
+                better &= candidate < d
             _put(out, candidate, better)
             _put(lowest, c, better)
     return out

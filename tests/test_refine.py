@@ -3,6 +3,8 @@ the background, keeps the prior where it cannot match."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -75,14 +77,20 @@ def edge_pair():
 def test_sharpens_a_blurred_depth_edge(edge_pair):
     left, right, truth, visible = edge_pair
     prior = cv2.blur(truth, (9, 9)) + 0.4  # the network's edge blur: ramps of 4 px either side
-    refined, _ = refine_disparity(left, right, prior)
     edge = cv2.dilate((cv2.Laplacian(truth, cv2.CV_32F) != 0).astype(np.uint8),
                       np.ones((9, 9), np.uint8)).astype(bool) & visible
-    prior_bad = (np.abs(prior - truth) > 1)[edge].mean()
-    refined_bad = (np.abs(refined - truth) > 1)[edge].mean()
-    assert prior_bad > 0.3
-    assert refined_bad < prior_bad / 3
+    fattened = edge & (truth < 10)  # the background beside the square, given its disparity
+    prior_bad = np.abs(prior - truth) > 1
+    assert prior_bad[edge].mean() > 0.3 and prior_bad[fattened].mean() > 0.5
+
+    refined, _ = refine_disparity(left, right, prior)  # snaps to farther neighbours only
+    refined_bad = np.abs(refined - truth) > 1
+    assert refined_bad[fattened].mean() < prior_bad[fattened].mean() / 5
     assert np.abs(refined - truth)[visible].mean() < np.abs(prior - truth)[visible].mean() / 3
+
+    both_ways, _ = refine_disparity(left, right, prior, RefineConfig(snap_farther=False))
+    both_bad = np.abs(both_ways - truth) > 1  # nearer neighbours too: the square's ramp as well
+    assert both_bad[edge].mean() < min(prior_bad[edge].mean(), refined_bad[edge].mean()) / 3
 
 
 def test_fills_the_occluded_strip_from_the_background(edge_pair):
@@ -90,8 +98,11 @@ def test_fills_the_occluded_strip_from_the_background(edge_pair):
     strip = ~visible & (np.arange(truth.shape[1]) - truth >= 0)  # hidden by the square
     assert strip[28:68, 68:80].all() and strip.sum() == 40 * 12
     prior = cv2.blur(truth, (9, 9)) + 0.4
-    kept, _ = refine_disparity(left, right, prior, RefineConfig(occlusion=False, fuse=False))
-    filled, _ = refine_disparity(left, right, prior, RefineConfig(fuse=False))
+    # snapping both ways first sharpens the square's own ramp, which the occlusion step
+    # would otherwise take for more occlusion: this tests the fill, given a sharp edge
+    cfg = RefineConfig(fuse=False, snap_farther=False)
+    kept, _ = refine_disparity(left, right, prior, dataclasses.replace(cfg, occlusion=False))
+    filled, _ = refine_disparity(left, right, prior, cfg)
     strip_error = np.abs(filled - truth)[strip].mean()
     assert strip_error < 0.85 * np.abs(kept - truth)[strip].mean()
     assert (np.abs(filled - truth)[strip] <= 1).mean() > 0.55
@@ -248,8 +259,8 @@ def test_refines_images_smaller_than_its_windows(shape):
 def test_snapping_only_takes_a_neighbours_disparity(edge_pair):
     left, right, truth, _ = edge_pair
     prior = cv2.blur(truth, (9, 9))
-    cfg = RefineConfig(snap=(4, 8), occlusion=False)
     searched, _ = refine_disparity(left, right, prior, RefineConfig(snap=(), occlusion=False))
+    cfg = RefineConfig(snap=(4, 8), snap_farther=False, occlusion=False)
     snapped, changed = refine_disparity(left, right, prior, cfg)
     h, w = truth.shape
     ys, xs = np.mgrid[:h, :w]
@@ -259,6 +270,9 @@ def test_snapping_only_takes_a_neighbours_disparity(edge_pair):
     assert np.any([snapped == o for o in options], axis=0).all()
     assert np.abs(snapped - searched).max() <= cfg.snap_limit
     np.testing.assert_array_equal(changed, snapped != prior)
+    assert (snapped > searched).any()  # both ways, some pixels moved nearer
+    farther, _ = refine_disparity(left, right, prior, dataclasses.replace(cfg, snap_farther=True))
+    assert (farther < searched).any() and (farther <= searched).all()
 
 
 def test_grey_inputs_match_rgb(smooth_pair):
