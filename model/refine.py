@@ -50,10 +50,10 @@ disparity of the background beside them, as no matching can. A pixel is taken as
 where the right view's map (the left map warped across, the nearest surface winning, and
 corrected by a band search of its own) disagrees with it by more than `occlusion_tol` px
 at the spot it lands on: the right camera sees something else there. It then takes the
-smaller of the nearest unflagged disparities left and right of it on its row. The test also
-flags pixels that are merely wrong, which the row fill mends where their surface goes on
-beside them. An occluded pixel that took the nearer surface's disparity (the commonest
-error there) is caught too, though its own map does not hide it.
+smaller of the nearest unflagged disparities left and right of it on its row. An occluded
+pixel that took the nearer surface's disparity is caught too, though its own map hides
+nothing there. The test also flags pixels that are merely wrong; they take a neighbour's
+disparity on their row, right where their surface goes on beside them.
 
 Textureless filling (`flat_std`) last gives each pixel whose matching window is flat (grey
 std below `flat_std`, about half a grey level: a saturated or uniformly painted area) the
