@@ -53,6 +53,7 @@ def summarise_log(run: Path) -> dict:
         "validation": [{"step": r["step"], **r["val"]} for r in vals],
         "gate_share_last_500": float(np.mean([r["gate"] for r in records[-500:]])),
         "config": cfg,
+        "texture_digest": _folder_digest(cfg.get("texture_dir")),
     }
 
 
@@ -66,6 +67,7 @@ STAGE_KEYS = (
     "validation",
     "gate_share_last_500",
     "config",
+    "texture_digest",
     "wall_clock",
     "gate_threshold_history",
 )
@@ -94,15 +96,18 @@ def _folder_digest(folder: str | None) -> str | None:
     return digest.hexdigest()
 
 
-def scene_stream(config: dict) -> tuple:
-    """What defines the sequence of training pairs of a run: sample i of every run with the
-    same stream is the same pair (model.data.batches: the scene seed is a function of
-    (seed, i); its pixels of the generator settings and the textures)."""
+def scene_stream(stage: dict) -> tuple:
+    """What defines the sequence of training pairs of a stage: sample i of every stage with
+    the same stream is the same pair (model.data.batches: the scene seed is a function of
+    (seed, i); its pixels of the generator settings and the textures). The textures are
+    known by the content hash recorded at the stage's export, where there is one: the
+    folder may have moved, changed or gone since."""
+    config = stage.get("config", {})
     crop = tuple(config.get("crop") or ())
     max_disparity = config.get("max_disparity") or (crop[1] / 6 if crop else None)
+    textures = stage.get("texture_digest") or _folder_digest(config.get("texture_dir"))
     return (config.get("dataset"), config.get("data_root"), config.get("seed", 0), crop,
-            float(max_disparity) if max_disparity else None,
-            _folder_digest(config.get("texture_dir")))
+            float(max_disparity) if max_disparity else None, textures)
 
 
 def unique_pairs(stages: list[dict]) -> int:
@@ -110,7 +115,7 @@ def unique_pairs(stages: list[dict]) -> int:
     the stream contributes its longest stage's pairs."""
     longest: dict[tuple, int] = {}
     for stage in stages:
-        key = scene_stream(stage.get("config", {}))
+        key = scene_stream(stage)
         longest[key] = max(longest.get(key, 0), stage["pairs_seen"])
     return sum(longest.values())
 
@@ -153,7 +158,7 @@ def main() -> None:
         ]
         summary = chain_stages(previous, summary)
         repeats = [i + 1 for i, st in enumerate(summary["stages"][:-1])
-                   if scene_stream(st.get("config", {})) == scene_stream(summary["config"])]
+                   if scene_stream(st) == scene_stream(summary["stages"][-1])]
         if repeats:
             print(f"warning: stage {stage} trains on the same pair stream as stage(s) "
                   f"{repeats} (same seed, generator settings and textures): pass a new "

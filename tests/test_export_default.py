@@ -73,3 +73,19 @@ def test_unique_pairs_count_a_repeated_pair_stream_once(tmp_path):
     assert export.unique_pairs(same) == 300 + 200  # b is its own stream; a: 200 of 100, 200
     chained = export.chain_stages({"stages": same[:1]}, same[1])
     assert chained["pairs_seen"] == 400 and chained["unique_pairs"] == 400  # now distinct
+
+
+def test_a_recorded_texture_digest_outlives_its_folder(tmp_path):
+    export = _export_module()
+    folder = tmp_path / "textures"
+    folder.mkdir()
+    (folder / "brick.jpg").write_bytes(b"pixels")
+    run = _run(tmp_path, 40, batch=2)
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "texture_dir": str(folder)}))
+    first = export.summarise_log(run)
+    assert first["texture_digest"] == export._folder_digest(str(folder)) != str(folder)
+    moved = {**first, "config": {**first["config"], "texture_dir": str(tmp_path / "gone")}}
+    assert export.unique_pairs([first, moved]) == 80  # the same images: one stream
+    unrecorded = {k: v for k, v in moved.items() if k != "texture_digest"}
+    assert export.unique_pairs([first, unrecorded]) == 160  # only the path is left to compare
