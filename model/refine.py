@@ -45,15 +45,13 @@ and window matching both spread the nearer surface over the farther one beside i
 the converse move is the one occluded pixels fall for, as any nearby disparity may match
 where no true match exists; on the tuning sets the nearer moves cost more than they fixed.
 
-Occlusion filling (`occlusion`) then gives the pixels the right camera cannot see the
+Occlusion filling (`occlusion`) last gives the pixels the right camera cannot see the
 disparity of the background beside them, as no matching can. A pixel is taken as occluded
-where the right view's map (the left map warped across, the nearest surface winning, and
-corrected by a band search of its own) disagrees with it by more than `occlusion_tol` px
-at the spot it lands on: the right camera sees something else there. It then takes the
-smaller of the nearest unflagged disparities left and right of it on its row. An occluded
-pixel that took the nearer surface's disparity is caught too, though its own map hides
-nothing there. The test also flags pixels that are merely wrong; they take a neighbour's
-disparity on their row, right where their surface goes on beside them.
+when two tests agree: its own map hides it (a pixel to its right lands on or behind the
+same right-view spot with a larger disparity), and the right view's map, the left map
+warped across and corrected by a band search of its own, disagrees with it by more than
+`occlusion_tol` px. It then takes the smaller of the nearest unoccluded disparities left
+and right of it on its row. Either test alone also flags pixels that are merely wrong.
 
 Textureless filling (`flat_std`) last gives each pixel whose matching window is flat (grey
 std below `flat_std`, about half a grey level: a saturated or uniformly painted area) the
@@ -422,8 +420,7 @@ def _mirror(a: np.ndarray) -> np.ndarray:
 
 def _fill_occlusions(L: np.ndarray, R: np.ndarray, d: np.ndarray, cfg: RefineConfig,
                      threads: int) -> np.ndarray:
-    """d with the pixels the right view's map disagrees with given their row's background
-    disparity."""
+    """d with the pixels both tests call occluded given their row's background disparity."""
     # The right view's map: d warped across, then corrected by the band search as a left
     # map of the mirrored pair (mirrored, the right view is the left one of a rectified
     # pair). Semi-global paths would cost as much again and change no decision here.
@@ -434,7 +431,18 @@ def _fill_occlusions(L: np.ndarray, R: np.ndarray, d: np.ndarray, cfg: RefineCon
     x_right = xs - d
     seen = cv2.remap(d_right, x_right, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=-np.inf)  # spots off the right image disagree
-    return _fill_from_row(d, np.abs(seen - d) > cfg.occlusion_tol)
+    occluded = (np.abs(seen - d) > cfg.occlusion_tol) & _hidden(d)
+    return _fill_from_row(d, occluded)
+
+
+def _hidden(d: np.ndarray, tol: float = 0.5) -> np.ndarray:
+    """Pixels whose right-view spot some pixel to their right lands on, or left of, by at
+    least `tol` px: in front of them, so the right camera cannot see them."""
+    landing = _pixel_grid(d.shape)[0] - d
+    nearest = np.minimum.accumulate(landing[:, ::-1], axis=1)[:, ::-1]  # min over x' >= x
+    hidden = np.zeros(d.shape, dtype=bool)
+    hidden[:, :-1] = nearest[:, 1:] <= landing[:, :-1] - tol
+    return hidden
 
 
 def _warp_to_right(d: np.ndarray) -> np.ndarray:

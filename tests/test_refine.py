@@ -14,6 +14,7 @@ from model.refine import (
     RefineConfig,
     _fill_from_row,
     _harmonic_fill,
+    _hidden,
     _semi_global,
     _warp_to_right,
     refine_disparity,
@@ -106,8 +107,15 @@ def test_fills_the_occluded_strip_from_the_background(edge_pair):
     assert strip_error < 0.85 * np.abs(kept - truth)[strip].mean()
     assert (np.abs(filled - truth)[strip] <= 1).mean() > 0.55
     assert np.abs(filled - truth)[visible].mean() <= np.abs(kept - truth)[visible].mean() + 1e-3
-    changed = filled != kept  # only values the background beside them has
+    changed = filled != kept  # only the background's values, and only where it is hidden
     assert changed.any() and np.isin(filled[changed], kept[~changed]).all()
+
+
+def test_hidden_pixels_are_those_a_nearer_surface_covers():
+    d = np.full((2, 40), 4.0, np.float32)
+    d[:, 20:] = 12.0  # the near surface lands 8 px further left: it covers x 13..19 of the
+    hidden = _hidden(d)  # far one (x = 12 lands on the same spot as x = 20: a tie)
+    assert hidden[:, 13:20].all() and hidden.sum() == 2 * 7
 
 
 def test_the_left_map_warped_right_keeps_the_nearest_surface():
