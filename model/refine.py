@@ -45,7 +45,7 @@ and window matching both spread the nearer surface over the farther one beside i
 the converse move is the one occluded pixels fall for, as any nearby disparity may match
 where no true match exists; on the tuning sets the nearer moves cost more than they fixed.
 
-Occlusion filling (`occlusion`) last gives the pixels the right camera cannot see the
+Occlusion filling (`occlusion`) then gives the pixels the right camera cannot see the
 disparity of the background beside them, as no matching can. A pixel is taken as occluded
 when two tests agree: its own map hides it (a pixel to its right lands on or behind the
 same right-view spot with a larger disparity), and the right view's map, the left map
