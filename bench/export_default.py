@@ -157,8 +157,9 @@ def main() -> None:
             json.dumps({"stage": 1, **json.loads(x)}) for x in LOG_SUMMARY.read_text().splitlines()
         ]
         summary = chain_stages(previous, summary)
+        stream = scene_stream(summary["stages"][-1])
         repeats = [i + 1 for i, st in enumerate(summary["stages"][:-1])
-                   if scene_stream(st) == scene_stream(summary["stages"][-1])]
+                   if scene_stream(st) == stream]
         if repeats:
             print(f"warning: stage {stage} trains on the same pair stream as stage(s) "
                   f"{repeats} (same seed, generator settings and textures): pass a new "
