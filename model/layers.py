@@ -17,6 +17,9 @@ LN_EPS = 1e-6
 # oneDNN's fused linear (bias and activation in the GEMM epilogue), in CPU builds of torch.
 _ONEDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn,
                                                                    "_linear_pointwise")
+# ... and in bf16 only where the CPU has bf16 instructions (AVX512-BF16 or AMX): elsewhere
+# (an AVX2-only CPU) oneDNN has no bf16 inner product and the op raises.
+_ONEDNN_BF16 = _ONEDNN_LINEAR and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
 class Linear(nn.Linear):
@@ -27,11 +30,11 @@ class Linear(nn.Linear):
     time of a ViT-B MLP's first layer on this machine. oneDNN's linear applies the bias
     and the GELU in the GEMM's epilogue instead: a ViT-B 352x704 tile ran about 7% faster
     in bf16 and 9% in fp32 (fp32 results equal to 2e-7). That path is taken only for
-    inference (no gradient recorded) on CPU in bf16 (autocast or bf16 weights) or fp32,
-    outside torch.compile (inductor fuses on its own); everything else is exactly
-    nn.Linear. Under bf16 autocast the bf16 copy of the weights is cached on the module
-    (half the fp32 weights' memory, kept while they are unchanged) instead of being cast
-    again on every forward.
+    inference (no gradient recorded) on CPU in bf16 (autocast or bf16 weights, where the
+    CPU has bf16 instructions) or fp32, outside torch.compile (inductor fuses on its own);
+    everything else is exactly nn.Linear. Under bf16 autocast the bf16 copy of the weights
+    is cached on the module (half the fp32 weights' memory, kept while they are unchanged)
+    instead of being cast again on every forward.
     """
 
     def __init__(self, in_features: int, out_features: int, bias: bool = True,
@@ -67,7 +70,9 @@ class Linear(nn.Linear):
             dtype = x.dtype
         else:
             return None  # F.linear's own dtype error
-        return dtype if dtype in (torch.bfloat16, torch.float32) else None
+        if dtype == torch.bfloat16:
+            return dtype if _ONEDNN_BF16 else None
+        return dtype if dtype == torch.float32 else None
 
     def _weights_as(self, dtype: torch.dtype) -> tuple[Tensor, Tensor | None]:
         weight, bias = self.weight, self.bias

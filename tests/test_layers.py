@@ -6,7 +6,9 @@ import pytest
 import torch
 from torch import nn
 
+from model import layers
 from model.layers import (
+    _ONEDNN_BF16,
     _ONEDNN_LINEAR,
     FLOP_FORMULAS,
     Attention,
@@ -268,7 +270,7 @@ def _fused_calls(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     return calls
 
 
-@pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
+@pytest.mark.skipif(not _ONEDNN_BF16, reason="no oneDNN bf16 linear on this CPU or build")
 @pytest.mark.parametrize("activation", [None, "gelu"])
 def test_linear_fused_bf16_path_matches_autocast_linear(
         activation: str | None, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -286,7 +288,7 @@ def test_linear_fused_bf16_path_matches_autocast_linear(
     torch.testing.assert_close(got.float(), expected.float(), atol=0.03, rtol=0.02)
 
 
-@pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
+@pytest.mark.skipif(not _ONEDNN_BF16, reason="no oneDNN bf16 linear on this CPU or build")
 def test_linear_fused_path_recasts_changed_weights() -> None:
     lin = Linear(8, 4)
     x = torch.randn(3, 8)
@@ -300,6 +302,24 @@ def test_linear_fused_path_recasts_changed_weights() -> None:
     assert lin._cast[1] is not cached
     torch.testing.assert_close(got.float(), nn.functional.linear(x, lin.weight, lin.bias),
                                atol=0.05, rtol=0.02)
+
+
+@pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
+@pytest.mark.parametrize("activation", [None, "gelu"])
+def test_linear_bf16_without_cpu_support_takes_the_autocast_path(
+        activation: str | None, monkeypatch: pytest.MonkeyPatch) -> None:
+    # an AVX2-only CPU: oneDNN's bf16 inner product would raise there
+    monkeypatch.setattr(layers, "_ONEDNN_BF16", False)
+    lin = Linear(16, 24, activation=activation)
+    x = torch.randn(5, 16)
+    calls = _fused_calls(monkeypatch)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        got = lin(x)
+        plain = nn.functional.linear(x, lin.weight, lin.bias)
+        expected = plain if activation is None else nn.functional.gelu(plain)
+    assert calls == [] and lin._cast is None
+    assert got.dtype == torch.bfloat16
+    torch.testing.assert_close(got, expected)
 
 
 @pytest.mark.skipif(not _ONEDNN_LINEAR, reason="this torch build has no oneDNN linear")
