@@ -9,7 +9,8 @@ range 2, holes filled from the nearest valid neighbours on the row) on:
      Motorcycle, evaluation only).
 Each set also has a row for the default with refinement (model.refine, the
 `refine` option of the Predictor, the API and the CLI). Then the seconds per 741x500 pair on
-this CPU and the model's size on disk.
+this CPU (fp32, bf16 where the CPU has bf16 instructions, and with refinement) and the
+model's size on disk.
 
     python bench/default_model.py [--checkpoint PATH] [--scenes 16] [--precision fp32]
                                   [--tile-size H W] [--pad-rows N]
@@ -18,6 +19,7 @@ this CPU and the model's size on disk.
 from __future__ import annotations
 
 import argparse
+import platform
 import time
 from pathlib import Path
 
@@ -28,6 +30,7 @@ import torch
 from model import Predictor, load_model
 from model.baselines import sgbm
 from model.data.evalsets import EvalPair, real_pairs_with_gt, synthetic_pairs, warped_photo_pairs
+from model.layers import CPU_BF16, emulated_precision
 from model.metrics import MetricAccumulator
 from model.refine import refine_disparity
 
@@ -47,6 +50,17 @@ def evaluate(pairs: list[EvalPair], predictor: Predictor) -> dict[str, dict[str,
         acc["+refine"].add(refined, pair.disparity)
         acc["sgbm"].add(sgbm(pair.left, pair.right, max_d), pair.disparity)
     return {k: a.aggregate("pixel") for k, a in acc.items()}
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux), else the machine type."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
 
 
 def print_table(title: str, results: dict[str, dict[str, float]], count: int
@@ -80,6 +94,9 @@ def main() -> None:
     model = load_model(args.checkpoint)
     predictor = Predictor(model, device="cpu", precision=args.precision, **tiling)
     meta = model.metadata
+    print(f"CPU: {cpu_name()}, torch kernels "
+          f"{torch.backends.cpu.get_cpu_capability()}, bf16 instructions "
+          f"{'yes' if CPU_BF16 else 'no'}, {torch.get_num_threads()} threads")
     print(f"model: preset {meta['preset']}, {meta['params'] / 1e6:.2f}M params, "
           f"{meta.get('provenance', '')}; tiles {predictor.tile_size}, "
           f"{predictor.pad_rows} rows mirrored above and below")
@@ -96,7 +113,13 @@ def main() -> None:
     pair = real_pairs_with_gt() or warped_photo_pairs()
     left = cv2.resize(pair[0].left, (741, 500))
     right = cv2.resize(pair[0].right, (741, 500))
-    for precision, refine in (("fp32", False), ("bf16", False), ("bf16", True)):
+    emulated = emulated_precision("cpu", "bf16")
+    fast = "fp32" if emulated else "bf16"
+    if emulated:
+        print(f"\nbf16 not timed: {emulated}")
+    for precision, refine in (("fp32", False), ("bf16", False), (fast, True)):
+        if precision == "bf16" and emulated:
+            continue
         timer = Predictor(model, device="cpu", precision=precision, refine=refine, **tiling)
         timer.predict(left, right)  # warm-up
         times = []

@@ -17,9 +17,29 @@ LN_EPS = 1e-6
 # oneDNN's fused linear (bias and activation in the GEMM epilogue), in CPU builds of torch.
 _ONEDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn,
                                                                    "_linear_pointwise")
-# ... and in bf16 only where the CPU has bf16 instructions (AVX512-BF16 or AMX): elsewhere
-# (an AVX2-only CPU) oneDNN has no bf16 inner product and the op raises.
-_ONEDNN_BF16 = _ONEDNN_LINEAR and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+# Whether this CPU computes bf16 / fp16 in hardware (AVX512-BF16 or AMX; AVX512-FP16 or
+# AMX-FP16). Elsewhere (an AVX2-only CPU) autocast emulates them, and oneDNN has no bf16
+# inner product at all: the fused linear below raises there.
+CPU_BF16 = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+CPU_FP16 = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_fp16_supported()
+_ONEDNN_BF16 = _ONEDNN_LINEAR and CPU_BF16
+
+
+def emulated_precision(device: torch.device | str, precision: str) -> str | None:
+    """Why autocast in `precision` ("fp32", "bf16" or "fp16") would run far slower than
+    fp32 on `device`, or None where it would not.
+
+    On an AVX2-only CPU (an AMD EPYC host) the default model's 741x500 pair took 27.9 s in
+    bf16 against 3.2 s in fp32, and a tiny training step 31 s against 2.8 s.
+    """
+    if torch.device(device).type != "cpu" or precision == "fp32":
+        return None
+    native = {"bf16": CPU_BF16, "fp16": CPU_FP16}.get(precision, True)
+    if native:
+        return None
+    need = "AVX512-BF16 or AMX" if precision == "bf16" else "AVX512-FP16 or AMX-FP16"
+    return (f"this CPU has no {precision} instructions ({need}), so {precision} is emulated, "
+            f"about 9x slower than fp32 on an AVX2 host: use fp32 here")
 
 
 class Linear(nn.Linear):

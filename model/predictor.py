@@ -6,6 +6,7 @@ resizing, ImageNet normalisation, tiling and stitching, device, precision and no
 
 from __future__ import annotations
 
+import logging
 import shutil
 import time
 from dataclasses import dataclass
@@ -16,6 +17,7 @@ import torch.nn.functional as F
 from PIL import Image
 from torch import Tensor
 
+from .layers import emulated_precision
 from .losses import bounded_log_scale, patchify, reconstruction_loss, unpatchify
 from .masking import random_token_mask
 from .network import UniTT
@@ -32,6 +34,7 @@ MAX_PIXELS = 40_000_000
 # beside this one).
 TOKENS_PER_BATCH = 2048
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -133,6 +136,9 @@ class Predictor:
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.device = torch.device(device)
+        slow = emulated_precision(self.device, precision)
+        if slow:
+            log.warning("Predictor precision %s: %s", precision, slow)
         self.model = model.eval().to(self.device)
         if self.device.type == "cpu":
             self.model.to(memory_format=torch.channels_last)

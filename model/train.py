@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import logging
 import math
 import os
 import signal
@@ -26,11 +27,14 @@ from torch import nn
 from .checkpoint import PROJECT_LICENCE, build_model, load_model, save_checkpoint
 from .config import get_preset
 from .data.batches import BatchPlan, DatasetBatches, SyntheticBatches
+from .layers import emulated_precision
 from .losses import LossConfig, unitt_loss
 from .masking import MaskingConfig, variable_ratio_mask
 from .metrics import disparity_metrics
 from .network import UniTT
 from .predictor import IMAGENET_MEAN, IMAGENET_STD
+
+logger = logging.getLogger(__name__)
 
 Progress = Callable[[dict], None]
 
@@ -257,6 +261,9 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
     device = pick_device(cfg.device, ddp.local_rank)
     if cfg.precision == "fp16" and device.type != "cuda":
         raise ValueError("fp16 training needs CUDA (it uses a grad scaler); use bf16 on CPU")
+    slow = emulated_precision(device, cfg.precision)
+    if slow:
+        logger.warning("training precision %s: %s (--precision fp32)", cfg.precision, slow)
 
     torch.manual_seed(cfg.seed)  # the from-scratch init
     model = make_model(cfg).to(device).train()

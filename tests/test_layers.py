@@ -349,6 +349,19 @@ def test_linear_takes_the_plain_path_for_training_and_mixed_dtypes(
     assert calls == []
 
 
+def test_emulated_precision_names_the_missing_instructions(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(layers, "CPU_BF16", False)
+    monkeypatch.setattr(layers, "CPU_FP16", True)
+    note = layers.emulated_precision("cpu", "bf16")
+    assert note is not None and "AVX512-BF16 or AMX" in note and "use fp32" in note
+    assert layers.emulated_precision("cpu", "fp16") is None
+    assert layers.emulated_precision("cpu", "fp32") is None
+    assert layers.emulated_precision(torch.device("cuda"), "bf16") is None  # not a CPU
+    monkeypatch.setattr(layers, "CPU_BF16", True)
+    assert layers.emulated_precision("cpu", "bf16") is None
+
+
 def test_linear_rejects_unknown_activation() -> None:
     with pytest.raises(ValueError, match="activation must be None or 'gelu'"):
         Linear(4, 4, activation="relu")

@@ -12,7 +12,7 @@ import torch
 from PIL import Image
 from torch import nn
 
-from model import build_model
+from model import build_model, layers
 from model.config import get_preset
 from model.data.evalsets import warp_to_right
 from model.predictor import IMAGENET_MEAN, Predictor, default_batch_size
@@ -223,6 +223,20 @@ def test_bf16_is_close_to_fp32(tiny_model, stereo_pair) -> None:
     assert np.corrcoef(bf16.disparity.ravel(), fp32.disparity.ravel())[0, 1] > 0.98
     assert not np.array_equal(bf16.disparity, fp32.disparity)  # it did run in bf16
     np.testing.assert_allclose(bf16.uncertainty, fp32.uncertainty, rtol=0.01)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_predictor_warns_where_the_cpu_emulates_bf16(
+        native: bool, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch.setattr(layers, "CPU_BF16", native)
+    with caplog.at_level("WARNING", logger="model.predictor"):
+        Predictor(ConstantModel(3.0), device="cpu", precision="bf16")
+        Predictor(ConstantModel(3.0), device="cpu", precision="fp32")
+    warned = [r.getMessage() for r in caplog.records]
+    if native:
+        assert warned == []
+    else:
+        assert len(warned) == 1 and "bf16 is emulated" in warned[0] and "fp32" in warned[0]
 
 
 def test_mask_ratio_in_predict_is_seeded(predictor: Predictor, stereo_pair) -> None:

@@ -1,0 +1,178 @@
+"""The tuning sets of the default model and its refinement, never the benchmark's.
+
+Weights and refinement settings are chosen on these sets; `bench/default_model.py` only
+reports. Four sets, all outside the training streams and the benchmark's scenes:
+  synthetic  8 generator scenes at 384x768 (held-out seeds 20,000+; the benchmark uses
+             10,000+ and training never reaches HELD_OUT_SEED);
+  cluttered  8 scenes at 480x736 built to look more like a room: disparities up to 64 px,
+             10 to 20 objects, half of them thin bars or poles and half with holes or
+             lattices, 70% photo-textured (held-out seeds 30,000+);
+  sharp      the same scenes without the per-view camera effects (noise, blur, gain);
+  textures   the training textures' crops (`model/recipes/textures`) warped by a known
+             smooth disparity field, as the benchmark warps its photographs.
+Each set prints EPE, bad@1, bad@2 and bad@8 (the share beyond the refinement's band) for
+the network, each refinement setting and SGBM.
+
+    python bench/tune_refine.py [--checkpoint PATH] [--cache preds.npz] [--precision fp32]
+                                [--refine '{}' '{"filter_radius": 13}' ...] [--sets ...]
+                                [--no-sgbm]
+
+--refine takes RefineConfig overrides as JSON, one setting per argument (default: the
+shipped settings; none: the network and SGBM only). --cache keeps the network's
+predictions in an .npz, so that settings can be compared without running the network
+again; a cache made from other weights or at another --precision is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from model import Predictor, load_model
+from model.baselines import sgbm
+from model.data.batches import HELD_OUT_SEED, single_thread
+from model.data.evalsets import EvalPair, photo_pair, synthetic_pairs
+from model.data.io import read_image
+from model.data.synthetic import SyntheticConfig, SyntheticStereo
+from model.refine import RefineConfig, refine_disparity
+
+TEXTURES = Path(__file__).resolve().parents[1] / "model" / "recipes" / "textures"
+THRESHOLDS = (1.0, 2.0, 8.0)
+
+
+def cluttered_pairs(count: int, sharp: bool, start: int = 30_000) -> list[EvalPair]:
+    config = SyntheticConfig(height=480, width=736, max_disparity=64.0, min_layers=10,
+                             max_layers=20, thin_prob=0.5, hole_prob=0.5,
+                             texture_dir=str(TEXTURES), texture_image_prob=0.7,
+                             photometric=not sharp)
+    gen = SyntheticStereo(config)
+    pairs = []
+    for i in range(count):
+        with single_thread():
+            b = gen.generate([HELD_OUT_SEED + start + i])
+        left, right = ((b[k][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+                       for k in ("left", "right"))
+        gt = np.where(b["valid"][0].numpy(), b["disparity"][0].numpy(), np.inf)
+        pairs.append(EvalPair(f"{'sharp' if sharp else 'cluttered'}:{i}", left, right,
+                              gt.astype(np.float32)))
+    return pairs
+
+
+def texture_pairs() -> list[EvalPair]:
+    files = sorted(p for p in TEXTURES.iterdir() if p.suffix == ".jpg")
+    return [photo_pair(f"texture:{p.stem}", read_image(p), seed=500 + i, width=384,
+                       max_disparity=24.0) for i, p in enumerate(files)]
+
+
+def tuning_sets() -> dict[str, list[EvalPair]]:
+    return {"synthetic": synthetic_pairs(8, 384, 768, start=20_000),
+            "cluttered": cluttered_pairs(8, sharp=False),
+            "sharp": cluttered_pairs(8, sharp=True),
+            "textures": texture_pairs()}
+
+
+class Pool:
+    """Pixel-pooled EPE and bad@t over the finite ground truth of several pairs."""
+
+    def __init__(self) -> None:
+        self.n, self.abs = 0, 0.0
+        self.bad = dict.fromkeys(THRESHOLDS, 0)
+
+    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        valid = np.isfinite(gt) & (gt > 0)
+        err = np.abs(pred[valid].astype(np.float64) - gt[valid])
+        self.n += err.size
+        self.abs += float(err.sum())
+        for t in THRESHOLDS:
+            self.bad[t] += int(np.count_nonzero(~(err <= t)))
+
+    def row(self) -> str:
+        n = max(self.n, 1)
+        return f"{self.abs / n:7.3f}" + "".join(f"{100 * self.bad[t] / n:8.2f}"
+                                                  for t in THRESHOLDS)
+
+
+def predictions(sets: dict[str, list[EvalPair]], checkpoint: str | None, precision: str,
+                cache: Path | None) -> dict[str, list[np.ndarray]]:
+    model = load_model(checkpoint)
+    digest = model.metadata.get("sha256") or hashlib.sha256(
+        b"".join(p.detach().float().numpy().tobytes() for p in model.parameters())).hexdigest()
+    digest = f"{digest} {precision}"
+    if cache is not None and cache.exists():
+        stored = np.load(cache)
+        if str(stored["digest"]) != digest:
+            raise SystemExit(f"{cache} holds predictions of other weights or another "
+                             "precision: delete it or give another --cache")
+        return {name: [stored[f"{name}/{i}"] for i in range(len(pairs))]
+                for name, pairs in sets.items()}
+    predictor = Predictor(model, device="cpu", precision=precision)
+    preds = {name: [predictor.predict(p.left, p.right).disparity for p in pairs]
+             for name, pairs in sets.items()}
+    if cache is not None:
+        arrays = {f"{name}/{i}": d for name, ds in preds.items() for i, d in enumerate(ds)}
+        tmp = cache.with_name(cache.name + ".part.npz")
+        np.savez_compressed(tmp, digest=np.array(digest), **arrays)
+        tmp.replace(cache)
+    return preds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", default=None, help="default: the embedded model")
+    parser.add_argument("--cache", type=Path, default=None,
+                        help=".npz of the network's predictions, made on first use")
+    parser.add_argument("--refine", nargs="*", default=["{}"],
+                        help="RefineConfig overrides as JSON, one setting each")
+    parser.add_argument("--sets", nargs="*", default=None, help="default: all four")
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
+                        help="the network's (the cache records it)")
+    parser.add_argument("--no-sgbm", action="store_true")
+    args = parser.parse_args()
+
+    fields = {f.name for f in dataclasses.fields(RefineConfig)}
+    configs = []
+    for text in args.refine:
+        try:
+            overrides = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise SystemExit(f"--refine {text!r} is not JSON: {err}") from None
+        unknown = set(overrides) - fields
+        if unknown:
+            raise SystemExit(f"--refine: unknown settings {sorted(unknown)}; RefineConfig has "
+                             f"{sorted(fields)}")
+        overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+        configs.append((text, RefineConfig(**overrides)))
+
+    sets = tuning_sets()
+    if args.sets:
+        missing = set(args.sets) - set(sets)
+        if missing:
+            raise SystemExit(f"--sets: unknown {sorted(missing)}; choose from {sorted(sets)}")
+    preds = predictions(sets, args.checkpoint, args.precision, args.cache)
+    for name, pairs in sets.items():
+        if args.sets and name not in args.sets:
+            continue
+        print(f"\n{name} ({len(pairs)} pairs): EPE, bad@1, bad@2, bad@8")
+        rows: list[tuple[str, RefineConfig | None]] = [("network", None), *(
+            (f"refine {text}", cfg) for text, cfg in configs)]
+        if not args.no_sgbm:
+            rows.append(("sgbm", None))
+        for label, cfg in rows:
+            pool = Pool()
+            for pair, pred in zip(pairs, preds[name], strict=True):
+                if label == "sgbm":
+                    pred = sgbm(pair.left, pair.right,
+                                float(pair.disparity[np.isfinite(pair.disparity)].max()))
+                elif cfg is not None:
+                    pred = refine_disparity(pair.left, pair.right, pred, cfg)[0]
+                pool.add(pred, pair.disparity)
+            print(f"  {label:40.40}{pool.row()}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,47 @@
+"""bench/tune_refine.py: the tuning sets' definitions and the pooled metrics it prints."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _tune_module():
+    spec = importlib.util.spec_from_file_location("tune_refine", REPO / "bench" / "tune_refine.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("tune_refine", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_pool_gives_pixel_weighted_epe_and_bad_shares() -> None:
+    pool = _tune_module().Pool()
+    gt = np.array([[1.0, 2.0, np.inf, 0.0]], dtype=np.float32)  # inf and 0: not counted
+    pool.add(np.array([[1.5, 12.0, 5.0, 9.0]], dtype=np.float32), gt)  # errors 0.5, 10
+    pool.add(np.array([[4.0]], dtype=np.float32), np.array([[1.0]], dtype=np.float32))  # 3
+    assert pool.n == 3 and abs(pool.abs - 13.5) < 1e-6
+    assert pool.bad == {1.0: 2, 2.0: 2, 8.0: 1}
+    assert pool.row().split() == ["4.500", "66.67", "66.67", "33.33"]
+
+
+def test_sharp_scenes_are_the_cluttered_ones_without_camera_effects() -> None:
+    tune = _tune_module()
+    (cluttered,), (sharp,) = tune.cluttered_pairs(1, sharp=False), tune.cluttered_pairs(1, True)
+    assert cluttered.left.shape == (480, 736, 3)
+    np.testing.assert_array_equal(cluttered.disparity, sharp.disparity)  # same geometry
+    assert not np.array_equal(cluttered.left, sharp.left)  # other photometry
+    finite = cluttered.disparity[np.isfinite(cluttered.disparity)]
+    assert finite.size and finite.max() <= 64.0
+
+
+def test_texture_pairs_warp_the_training_textures_only() -> None:
+    pairs = _tune_module().texture_pairs()
+    names = {p.name.split(":")[1].rsplit("-", 1)[0] for p in pairs}
+    assert len(pairs) == 40 and names <= {"brick", "grass", "gravel", "camera", "coins", "cell",
+                                          "retina", "hubble_deep_field", "text", "ihc"}
+    assert all(p.left.shape == (256, 384, 3) for p in pairs)
