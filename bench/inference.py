@@ -54,7 +54,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model import PRESETS, Predictor, build_model, load_model  # noqa: E402
 from model.data.evalsets import real_pairs_with_gt  # noqa: E402
-from model.layers import FLOP_FORMULAS  # noqa: E402
+from model.layers import FLOP_FORMULAS, emulated_precision  # noqa: E402
 from model.predictor import compile_tiles, default_batch_size  # noqa: E402
 from model.tiling import tile_windows  # noqa: E402
 
@@ -466,6 +466,11 @@ def main(argv: list[str] | None = None) -> None:
     unknown = [n for n in names if n not in PRESETS]
     if unknown:
         raise SystemExit(f"unknown presets {unknown}; known: {', '.join(PRESETS)}")
+    emulated = emulated_precision("cpu", "bf16")
+    if emulated:
+        raise SystemExit(f"bench/inference.py times bf16 against this CPU's bf16 peak, but "
+                         f"{emulated}. `python bench/default_model.py` times the default "
+                         "model's pair in fp32.")
     if args.threads:
         torch.set_num_threads(args.threads)
     trained = (load_model(args.checkpoint).config.name,) if args.checkpoint else ()

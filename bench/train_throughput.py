@@ -18,6 +18,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from model import build_model
 from model.data.synthetic import SyntheticConfig, SyntheticStereo
+from model.layers import emulated_precision
 from model.losses import LossConfig, unitt_loss
 from model.masking import MaskingConfig, variable_ratio_mask
 from model.train import normalise, param_groups
@@ -59,23 +60,27 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--steps", type=int, default=6)
     args = parser.parse_args()
-    peaks = {p: matmul_peak(dtype, repeats=5)[0]
-             for p, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
-    print(f"threads {torch.get_num_threads()}; matmul peak fp32 {peaks['fp32']:.0f} GFLOP/s, "
-          f"bf16 {peaks['bf16']:.0f} GFLOP/s")
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+    emulated = emulated_precision("cpu", "bf16")
+    if emulated:  # its steps take about 11x fp32's, its 4096^2 peak GEMMs minutes
+        del dtypes["bf16"]
+        print(f"bf16 not measured: {emulated}")
+    peaks = {p: matmul_peak(dtype, repeats=5)[0] for p, dtype in dtypes.items()}
+    print(f"threads {torch.get_num_threads()}; matmul peak "
+          + ", ".join(f"{p} {peak:.0f} GFLOP/s" for p, peak in peaks.items()))
     print(f"{'preset':8} {'crop':>9} {'GFLOP/step':>11} {'precision':>9} {'pairs/s':>8} "
           f"{'% peak':>7}")
     results = {}
     for preset in args.presets:
-        for precision in ("fp32", "bf16"):
+        for precision in dtypes:
             pairs_s, gflop = measure(preset, precision, args.batch_size, args.steps)
             crop = "x".join(map(str, build_model(preset).config.crop))
             share = 100 * gflop * pairs_s / args.batch_size / peaks[precision]
             results[preset, precision] = (pairs_s, crop)
             print(f"{preset:8} {crop:>9} {gflop:11.1f} {precision:>9} {pairs_s:8.1f} "
                   f"{share:6.1f}%")
-    if ("tiny", "bf16") in results:
-        pairs_s, crop = max(results["tiny", p] for p in ("fp32", "bf16"))
+    if "tiny" in args.presets:
+        pairs_s, crop = max(results["tiny", p] for p in dtypes)
         verdict = "met" if pairs_s >= 10 else "NOT met"
         print(f"target tiny >= 10 pairs/s at 192x384 or larger: {verdict} "
               f"({pairs_s:.1f} pairs/s at {crop})")
