@@ -260,7 +260,8 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
                             torch.cuda.is_available() else "cpu")
     device = pick_device(cfg.device, ddp.local_rank)
     if cfg.precision == "fp16" and device.type != "cuda":
-        raise ValueError("fp16 training needs CUDA (it uses a grad scaler); use bf16 on CPU")
+        raise ValueError("fp16 training needs CUDA (it uses a grad scaler); on a CPU use bf16 "
+                         "where it has bf16 instructions (AVX512-BF16 or AMX), else fp32")
     slow = emulated_precision(device, cfg.precision)
     if slow:
         logger.warning("training precision %s: %s (--precision fp32)", cfg.precision, slow)

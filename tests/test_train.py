@@ -139,6 +139,23 @@ def test_resume_without_checkpoint_says_so(tmp_path):
         train(TrainConfig(out=str(tmp_path), **FAST), resume=True)
 
 
+def test_fp16_on_cpu_is_refused_before_any_work(tmp_path):
+    with pytest.raises(ValueError, match="fp16 training needs CUDA.*else fp32"):
+        train(TrainConfig(out=str(tmp_path / "run"), device="cpu", **{**FAST, "precision": "fp16"}))
+    assert not (tmp_path / "run").exists()
+
+
+def test_bf16_where_the_cpu_emulates_it_warns_once(tmp_path, monkeypatch, caplog):
+    from model import layers
+
+    monkeypatch.setattr(layers, "CPU_BF16", False)
+    with caplog.at_level("WARNING", logger="model.train"):
+        train(TrainConfig(out=str(tmp_path), device="cpu", **{**FAST, "steps": 1,
+                                                              "precision": "bf16"}))
+    warned = [r.getMessage() for r in caplog.records if r.name == "model.train"]
+    assert len(warned) == 1 and "bf16 is emulated" in warned[0] and "--precision fp32" in warned[0]
+
+
 def test_cli_train_with_config_file_and_flags(tmp_path, capsys):
     config = tmp_path / "cfg.json"
     config.write_text(json.dumps({"preset": "tiny", "steps": 50, "batch_size": 2,
