@@ -108,6 +108,12 @@ def predictions(sets: dict[str, list[EvalPair]], checkpoint: str | None, precisi
         if str(stored["digest"]) != digest:
             raise SystemExit(f"{cache} holds predictions of other weights or another "
                              "precision: delete it or give another --cache")
+        missing = [f"{name}/{i}" for name, pairs in sets.items() for i in range(len(pairs))
+                   if f"{name}/{i}" not in stored.files]
+        if missing:
+            raise SystemExit(f"{cache} has no prediction for {len(missing)} pairs (first "
+                             f"{missing[0]}): it was made for other sets; delete it or give "
+                             "another --cache")
         return {name: [stored[f"{name}/{i}"] for i in range(len(pairs))]
                 for name, pairs in sets.items()}
     predictor = Predictor(model, device="cpu", precision=precision)
