@@ -43,9 +43,11 @@ def evaluate(pairs: list[EvalPair], predictor: Predictor) -> dict[str, dict[str,
     for pair in pairs:
         finite = pair.disparity[np.isfinite(pair.disparity)]
         max_d = float(finite.max()) if finite.size else 64.0
-        pred = predictor.predict(pair.left, pair.right).disparity
+        out = predictor.predict(pair.left, pair.right)
+        pred = out.disparity
         # as Predictor.predict(refine=True) does, on the same prediction: one network run
-        refined, _ = refine_disparity(pair.left, pair.right, pred, predictor.refine_config)
+        refined, _ = refine_disparity(pair.left, pair.right, pred, predictor.refine_config,
+                                      uncertainty=out.uncertainty)
         acc["default"].add(pred, pair.disparity)
         acc["+refine"].add(refined, pair.disparity)
         acc["sgbm"].add(sgbm(pair.left, pair.right, max_d), pair.disparity)

@@ -98,29 +98,35 @@ class Pool:
 
 
 def predictions(sets: dict[str, list[EvalPair]], checkpoint: str | None, precision: str,
-                cache: Path | None) -> dict[str, list[np.ndarray]]:
+                cache: Path | None) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """The network's (disparity, uncertainty) of every pair, from `cache` where it holds them."""
     model = load_model(checkpoint)
     digest = model.metadata.get("sha256") or hashlib.sha256(
         b"".join(p.detach().float().numpy().tobytes() for p in model.parameters())).hexdigest()
     digest = f"{digest} {precision}"
+    keys = {name: [f"{name}/{i}" for i in range(len(pairs))] for name, pairs in sets.items()}
     if cache is not None and cache.exists():
         stored = np.load(cache)
         if str(stored["digest"]) != digest:
             raise SystemExit(f"{cache} holds predictions of other weights or another "
                              "precision: delete it or give another --cache")
-        missing = [f"{name}/{i}" for name, pairs in sets.items() for i in range(len(pairs))
-                   if f"{name}/{i}" not in stored.files]
+        missing = [k for ks in keys.values() for k in ks
+                   if k not in stored.files or f"{k}/u" not in stored.files]
         if missing:
             raise SystemExit(f"{cache} has no prediction for {len(missing)} pairs (first "
-                             f"{missing[0]}): it was made for other sets; delete it or give "
-                             "another --cache")
-        return {name: [stored[f"{name}/{i}"] for i in range(len(pairs))]
-                for name, pairs in sets.items()}
+                             f"{missing[0]}): it was made for other sets or by an older "
+                             "version; delete it or give another --cache")
+        return {name: [(stored[k], stored[f"{k}/u"]) for k in ks] for name, ks in keys.items()}
     predictor = Predictor(model, device="cpu", precision=precision)
-    preds = {name: [predictor.predict(p.left, p.right).disparity for p in pairs]
-             for name, pairs in sets.items()}
+    preds = {}
+    for name, pairs in sets.items():
+        outs = [predictor.predict(p.left, p.right) for p in pairs]
+        preds[name] = [(out.disparity, out.uncertainty) for out in outs]
     if cache is not None:
-        arrays = {f"{name}/{i}": d for name, ds in preds.items() for i, d in enumerate(ds)}
+        arrays = {}
+        for name, ks in keys.items():
+            for k, (d, u) in zip(ks, preds[name], strict=True):
+                arrays[k], arrays[f"{k}/u"] = d, u
         tmp = cache.with_name(cache.name + ".part.npz")
         np.savez_compressed(tmp, digest=np.array(digest), **arrays)
         tmp.replace(cache)
@@ -170,12 +176,13 @@ def main() -> None:
             rows.append(("sgbm", None))
         for label, cfg in rows:
             pool = Pool()
-            for pair, pred in zip(pairs, preds[name], strict=True):
+            for pair, (pred, uncertainty) in zip(pairs, preds[name], strict=True):
                 if label == "sgbm":
                     pred = sgbm(pair.left, pair.right,
                                 float(pair.disparity[np.isfinite(pair.disparity)].max()))
-                elif cfg is not None:
-                    pred = refine_disparity(pair.left, pair.right, pred, cfg)[0]
+                elif cfg is not None:  # as Predictor.predict(refine=True) does
+                    pred = refine_disparity(pair.left, pair.right, pred, cfg,
+                                            uncertainty=uncertainty)[0]
                 pool.add(pred, pair.disparity)
             print(f"  {label:40.40}{pool.row()}", flush=True)
 

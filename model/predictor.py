@@ -252,8 +252,8 @@ class Predictor:
         fused = stitch(fields, tile_weights(log_scale_t), windows, padded)
         pred = self._finish(fused[:, pad:pad + size[0]], (h, w), start)
         if refine:
-            pred.disparity, pred.refined = refine_disparity(left, right, pred.disparity,
-                                                            self.refine_config)
+            pred.disparity, pred.refined = refine_disparity(
+                left, right, pred.disparity, self.refine_config, uncertainty=pred.uncertainty)
             pred.elapsed_s = time.perf_counter() - start
         return pred
 

@@ -30,6 +30,10 @@ Band search, a cost-volume filter (Hosni et al.) whose labels are offsets from t
 Fusion (`fuse`) then gives the pixels the network missed by more than the band a second
 chance: OpenCV's SGBM searches the whole range, and a band search around its disparity
 offers each pixel a second candidate, taken where its guided cost is lower by `fuse_margin`.
+Given the network's uncertainty (its Laplace scale b, as the Predictor passes it), the
+margin shrinks to fuse_margin * `fuse_uncertain` / b where b exceeds `fuse_uncertain` px
+and the candidate lies within `fuse_within` b of the network's disparity: where the
+network says it is unsure, a match its own distribution allows needs less evidence.
 
 Offsets spread a smooth error's correction over a surface, but not across a blurred depth
 edge, where the error itself jumps. Edge snapping then lets each pixel take the disparity
@@ -107,6 +111,10 @@ class RefineConfig:
     # pixel has no texture to match and is interpolated from the pixels around it (0: off)
     fuse: bool = True  # also search around SGBM's disparity and keep the better match
     fuse_margin: float = 0.2  # aggregated cost SGBM's match must gain to be taken
+    fuse_uncertain: float = 2.0  # px of network uncertainty above which that margin shrinks
+    # as fuse_uncertain / uncertainty (0: off) ...
+    fuse_within: float = 1.5  # ... for SGBM disparities within this many uncertainties of
+    # the network's
     occlusion: bool = True  # fill occluded pixels from the background beside them
     occlusion_tol: float = 2.0  # px of left-right disagreement an occluded pixel shows
 
@@ -130,6 +138,9 @@ class RefineConfig:
             raise ValueError(f"occlusion_tol must be > 0 px, got {self.occlusion_tol}")
         if self.fuse_margin < 0:
             raise ValueError(f"fuse_margin must be >= 0, got {self.fuse_margin}")
+        if self.fuse_uncertain < 0 or self.fuse_within < 0:
+            raise ValueError(f"fuse_uncertain and fuse_within must be >= 0 (0: off), got "
+                             f"{self.fuse_uncertain} and {self.fuse_within}")
         if self.flat_std < 0:
             raise ValueError(f"flat_std must be >= 0 (0: off), got {self.flat_std}")
         if not self.snap_cost > 0 or self.snap_margin < 0 or not self.snap_limit > 0:
@@ -151,11 +162,14 @@ def grey(image: np.ndarray) -> np.ndarray:
 
 
 def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
-                     config: RefineConfig = RefineConfig(), threads: int | None = None
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     config: RefineConfig = RefineConfig(), threads: int | None = None,
+                     uncertainty: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Refined (H, W) float32 disparity and the (H, W) bool mask of the pixels changed.
 
     left/right: the rectified pair at the disparity's size (RGB or grey uint8).
+    uncertainty: the network's (H, W) Laplace scale of `disparity`, px (optional). Where it
+        exceeds `fuse_uncertain`, fusion takes SGBM's match at a lower margin if it lies
+        within `fuse_within` uncertainties of the network's disparity.
     threads: row bands refined at once (default: the CPUs this process may use). numpy and
         OpenCV release the GIL and each band's filters are single-threaded, so two bands
         on two cores take little more than half the time of one.
@@ -169,10 +183,13 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
     if L.shape != R.shape or L.shape != d0.shape:
         raise ValueError(f"refinement needs the pair and the disparity at one size, got "
                          f"{L.shape}, {R.shape} and {d0.shape}")
+    if uncertainty is not None and np.shape(uncertainty) != d0.shape:
+        raise ValueError(f"refinement needs the uncertainty at the disparity's size, got "
+                         f"{np.shape(uncertainty)} and {d0.shape}")
     threads = threads or len(os.sched_getaffinity(0))
     d, cost = _band_search(L, R, d0, config, threads)
     if config.fuse:
-        d = _fuse_classical(left, right, L, R, d0, d, cost, config, threads)
+        d = _fuse_classical(left, right, L, R, d0, d, cost, config, threads, uncertainty)
     if config.snap:
         halo = max(config.snap) + 2 * config.snap_radius + _NORM_RADIUS
         d = _in_bands(_snap_edges, halo, L, R, d, config, threads)
@@ -311,20 +328,31 @@ def _band_search(L: np.ndarray, R: np.ndarray, d0: np.ndarray, cfg: RefineConfig
 
 def _fuse_classical(left: np.ndarray, right: np.ndarray, L: np.ndarray, R: np.ndarray,
                     d0: np.ndarray, d: np.ndarray, cost: np.ndarray, cfg: RefineConfig,
-                    threads: int) -> np.ndarray:
+                    threads: int, uncertainty: np.ndarray | None = None) -> np.ndarray:
     """d, with the pixels where a band search around SGBM's disparity matches better.
 
     SGBM searches the whole disparity range, so it finds matches the network missed by
     more than the band; its answers are only candidates, each band-searched like the
     network's and taken where its guided cost is lower by `fuse_margin` and it differs by
     more than a pixel. Pixels SGBM left without a unique match offer nothing.
+
+    Where the network says it is unsure (uncertainty b above `fuse_uncertain` px) and the
+    candidate lies within `fuse_within` b of the network's own disparity, that is, where
+    the network's Laplace distribution still allows it, the margin shrinks to
+    fuse_margin * fuse_uncertain / b.
     """
     classical = sgbm_raw(left, right, 1.25 * float(d0.max()) + 8.0)
     valid = np.isfinite(classical)
     if not valid.any():
         return d
     candidate, candidate_cost = _band_search(L, R, np.where(valid, classical, d0), cfg, threads)
-    better = valid & (candidate_cost < cost - cfg.fuse_margin) & (np.abs(candidate - d) > 1.0)
+    margin: np.ndarray | float = cfg.fuse_margin
+    if uncertainty is not None and cfg.fuse_uncertain > 0 and cfg.fuse_within > 0:
+        b = np.maximum(np.asarray(uncertainty, dtype=np.float32), 1e-6)
+        allowed = np.abs(candidate - d0) <= cfg.fuse_within * b
+        margin = np.where(allowed, cfg.fuse_margin * np.minimum(1.0, cfg.fuse_uncertain / b),
+                          cfg.fuse_margin)
+    better = valid & (candidate_cost < cost - margin) & (np.abs(candidate - d) > 1.0)
     return np.where(better, candidate, d)
 
 

@@ -270,6 +270,22 @@ def test_refine_corrects_the_network_below_a_pixel() -> None:
     assert on_by_default.predict(left, right, refine=False).refined is None
 
 
+def test_refine_gets_the_networks_uncertainty(monkeypatch: pytest.MonkeyPatch, stereo_pair
+                                              ) -> None:
+    import model.predictor as predictor_module
+
+    seen = []
+
+    def spy(left, right, disparity, config, uncertainty=None):
+        seen.append(uncertainty)
+        return disparity, np.zeros(disparity.shape, bool)
+
+    monkeypatch.setattr(predictor_module, "refine_disparity", spy)
+    out = Predictor(ConstantModel(3.0), device="cpu", tile_size=TILE).predict(
+        *stereo_pair, refine=True)
+    assert len(seen) == 1 and seen[0] is out.uncertainty
+
+
 # ------------------------------------------------------------------ errors
 @pytest.mark.parametrize(
     "left, right, message",

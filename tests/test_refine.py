@@ -248,6 +248,42 @@ def test_fusion_finds_the_matches_beyond_the_band(smooth_pair):
         np.abs(banded - field)[inner & ~region].mean() + 0.02)  # and cost nothing elsewhere
 
 
+def test_fusion_trusts_sgbm_more_where_the_network_is_unsure(monkeypatch):
+    from model import refine
+
+    h, w = 4, 6
+    d0 = np.full((h, w), 10.0, np.float32)  # the network's disparity
+    cost = np.full((h, w), 0.5, np.float32)  # the band search's cost around it
+    candidate = np.full((h, w), 14.0, np.float32)  # SGBM's, 4 px away ...
+    candidate[:, 3:] = 20.0  # ... and 10 px away on the right half
+    monkeypatch.setattr(refine, "sgbm_raw", lambda *a: candidate.copy())
+    # every candidate matches better by 0.15: under the margin of 0.2, over its half
+    monkeypatch.setattr(refine, "_band_search", lambda L, R, d, cfg, t: (d, cost - 0.15))
+    img = np.zeros((h, w), np.float32)
+    cfg = RefineConfig()  # fuse_margin 0.2, fuse_uncertain 2 px, fuse_within 1.5
+
+    def fused(uncertainty):
+        u = None if uncertainty is None else np.full((h, w), uncertainty, np.float32)
+        return refine._fuse_classical(img, img, img, img, d0, d0, cost, cfg, 1, u)
+
+    np.testing.assert_array_equal(fused(None), d0)  # no uncertainty: the margin holds
+    np.testing.assert_array_equal(fused(1.5), d0)  # sure enough: the margin holds
+    unsure = fused(4.0)  # margin 0.2 * 2 / 4 = 0.1, for candidates within 1.5 * 4 = 6 px
+    np.testing.assert_array_equal(unsure[:, :3], 14.0)
+    np.testing.assert_array_equal(unsure[:, 3:], 10.0)  # 10 px: beyond what b allows
+    off = dataclasses.replace(cfg, fuse_uncertain=0.0)
+    np.testing.assert_array_equal(
+        refine._fuse_classical(img, img, img, img, d0, d0, cost, off, 1,
+                               np.full((h, w), 4.0, np.float32)), d0)
+
+
+def test_the_uncertainty_must_match_the_disparity():
+    img = np.zeros((32, 64, 3), np.uint8)
+    with pytest.raises(ValueError, match="uncertainty at the disparity's size"):
+        refine_disparity(img, img, np.zeros((32, 64), np.float32),
+                         uncertainty=np.ones((32, 60), np.float32))
+
+
 @pytest.mark.parametrize("shape", [(8, 12), (40, 1), (3, 3), (1, 40)])
 def test_refines_images_smaller_than_its_windows(shape):
     left = np.random.default_rng(0).integers(0, 256, shape + (3,), dtype=np.uint8)
@@ -294,6 +330,8 @@ def test_grey_inputs_match_rgb(smooth_pair):
     (dict(flat_std=-1.0), "flat_std"),
     (dict(occlusion_tol=0.0), "occlusion_tol"),
     (dict(fuse_margin=-0.1), "fuse_margin"),
+    (dict(fuse_uncertain=-1.0), "fuse_uncertain and fuse_within"),
+    (dict(fuse_within=-1.0), "fuse_uncertain and fuse_within"),
     (dict(smooth_p1=0.6, smooth_p2=0.5), "smooth_p1 <= smooth_p2"),
     (dict(smooth_p1=-0.1), "smooth_p1 <= smooth_p2"),
 ])
