@@ -78,9 +78,10 @@ def test_eval_refine_runs_the_refinement(middlebury, tmp_path, tiny_model, monke
     calls = []
     original = predictor_mod.refine_disparity
 
-    def spy(left, right, disparity, config):
+    def spy(left, right, disparity, config, uncertainty=None):
         calls.append(disparity.shape)
-        return original(left, right, disparity, config)
+        assert uncertainty is not None and uncertainty.shape == disparity.shape
+        return original(left, right, disparity, config, uncertainty=uncertainty)
 
     monkeypatch.setattr(predictor_mod, "refine_disparity", spy)
     ckpt = str(save_checkpoint(tiny_model, tmp_path / "tiny.safetensors", provenance="test",
