@@ -116,12 +116,11 @@ def main() -> None:
     left = cv2.resize(pair[0].left, (741, 500))
     right = cv2.resize(pair[0].right, (741, 500))
     emulated = emulated_precision("cpu", "bf16")
-    fast = "fp32" if emulated else "bf16"
+    modes = [("fp32", False), ("fp32", True)] if emulated else [
+        ("fp32", False), ("bf16", False), ("bf16", True)]
     if emulated:
         print(f"\nbf16 not timed: {emulated}")
-    for precision, refine in (("fp32", False), ("bf16", False), (fast, True)):
-        if precision == "bf16" and emulated:
-            continue
+    for precision, refine in modes:
         timer = Predictor(model, device="cpu", precision=precision, refine=refine, **tiling)
         timer.predict(left, right)  # warm-up
         times = []

@@ -35,10 +35,9 @@ import numpy as np
 
 from model import Predictor, load_model
 from model.baselines import sgbm
-from model.data.batches import HELD_OUT_SEED, single_thread
 from model.data.evalsets import EvalPair, photo_pair, synthetic_pairs
 from model.data.io import read_image
-from model.data.synthetic import SyntheticConfig, SyntheticStereo
+from model.data.synthetic import SyntheticConfig
 from model.refine import RefineConfig, refine_disparity
 
 TEXTURES = Path(__file__).resolve().parents[1] / "model" / "recipes" / "textures"
@@ -50,17 +49,8 @@ def cluttered_pairs(count: int, sharp: bool, start: int = 30_000) -> list[EvalPa
                              max_layers=20, thin_prob=0.5, hole_prob=0.5,
                              texture_dir=str(TEXTURES), texture_image_prob=0.7,
                              photometric=not sharp)
-    gen = SyntheticStereo(config)
-    pairs = []
-    for i in range(count):
-        with single_thread():
-            b = gen.generate([HELD_OUT_SEED + start + i])
-        left, right = ((b[k][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-                       for k in ("left", "right"))
-        gt = np.where(b["valid"][0].numpy(), b["disparity"][0].numpy(), np.inf)
-        pairs.append(EvalPair(f"{'sharp' if sharp else 'cluttered'}:{i}", left, right,
-                              gt.astype(np.float32)))
-    return pairs
+    return synthetic_pairs(count, start=start, config=config,
+                           name="sharp" if sharp else "cluttered")
 
 
 def texture_pairs() -> list[EvalPair]:

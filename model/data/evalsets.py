@@ -13,9 +13,13 @@ from __future__ import annotations
 import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:
+    from .synthetic import SyntheticConfig
 
 
 @dataclass
@@ -27,13 +31,18 @@ class EvalPair:
     noc: np.ndarray | None = None  # (H, W) bool
 
 
-def synthetic_pairs(count: int, height: int = 256, width: int = 512, start: int = 0
+def synthetic_pairs(count: int, height: int = 256, width: int = 512, start: int = 0,
+                    config: SyntheticConfig | None = None, name: str = "synthetic"
                     ) -> list[EvalPair]:
-    """Held-out synthetic scenes (seeds HELD_OUT_SEED + start + i, never used in training)."""
+    """Held-out synthetic scenes (seeds HELD_OUT_SEED + start + i, never used in training).
+
+    config: the scenes' generator settings (default: the generator's own at height x width;
+    when given, its size wins). name: the pairs' name prefix.
+    """
     from .batches import HELD_OUT_SEED, single_thread
     from .synthetic import SyntheticConfig, SyntheticStereo
 
-    gen = SyntheticStereo(SyntheticConfig(height=height, width=width))
+    gen = SyntheticStereo(config or SyntheticConfig(height=height, width=width))
     def to_image(t):
         return (t[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
 
@@ -42,7 +51,7 @@ def synthetic_pairs(count: int, height: int = 256, width: int = 512, start: int 
         with single_thread():
             b = gen.generate([HELD_OUT_SEED + start + i])
         gt = np.where(b["valid"][0].numpy(), b["disparity"][0].numpy(), np.inf)
-        pairs.append(EvalPair(f"synthetic:{start + i}", to_image(b["left"]),
+        pairs.append(EvalPair(f"{name}:{start + i}", to_image(b["left"]),
                               to_image(b["right"]), gt.astype(np.float32), b["noc"][0].numpy()))
     return pairs
 
