@@ -38,6 +38,7 @@ from model.baselines import sgbm
 from model.data.evalsets import EvalPair, photo_pair, synthetic_pairs
 from model.data.io import read_image
 from model.data.synthetic import SyntheticConfig
+from model.metrics import MetricAccumulator
 from model.refine import RefineConfig, refine_disparity
 
 TEXTURES = Path(__file__).resolve().parents[1] / "model" / "recipes" / "textures"
@@ -66,25 +67,10 @@ def tuning_sets() -> dict[str, list[EvalPair]]:
             "textures": texture_pairs()}
 
 
-class Pool:
-    """Pixel-pooled EPE and bad@t over the finite ground truth of several pairs."""
-
-    def __init__(self) -> None:
-        self.n, self.abs = 0, 0.0
-        self.bad = dict.fromkeys(THRESHOLDS, 0)
-
-    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
-        valid = np.isfinite(gt) & (gt > 0)
-        err = np.abs(pred[valid].astype(np.float64) - gt[valid])
-        self.n += err.size
-        self.abs += float(err.sum())
-        for t in THRESHOLDS:
-            self.bad[t] += int(np.count_nonzero(~(err <= t)))
-
-    def row(self) -> str:
-        n = max(self.n, 1)
-        return f"{self.abs / n:7.3f}" + "".join(f"{100 * self.bad[t] / n:8.2f}"
-                                                  for t in THRESHOLDS)
+def pooled_row(acc: MetricAccumulator) -> str:
+    """Pixel-pooled EPE and bad@t of everything in `acc`, as one printed row."""
+    m = acc.aggregate("pixel")
+    return f"{m['epe']:7.3f}" + "".join(f"{m[f'bad{t:g}']:8.2f}" for t in acc.thresholds)
 
 
 def predictions(sets: dict[str, list[EvalPair]], checkpoint: str | None, precision: str,
@@ -165,7 +151,7 @@ def main() -> None:
         if not args.no_sgbm:
             rows.append(("sgbm", None))
         for label, cfg in rows:
-            pool = Pool()
+            pool = MetricAccumulator(THRESHOLDS)
             for pair, (pred, uncertainty) in zip(pairs, preds[name], strict=True):
                 if label == "sgbm":
                     pred = sgbm(pair.left, pair.right,
@@ -174,7 +160,7 @@ def main() -> None:
                     pred = refine_disparity(pair.left, pair.right, pred, cfg,
                                             uncertainty=uncertainty)[0]
                 pool.add(pred, pair.disparity)
-            print(f"  {label:40.40}{pool.row()}", flush=True)
+            print(f"  {label:40.40}{pooled_row(pool)}", flush=True)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,8 @@ With a ``noc`` (non-occluded) mask the same metrics are also computed over
 
 Inputs may be numpy arrays or torch tensors, shaped (H, W) or (B, H, W); a batch is
 treated as one pool of pixels (pixel-weighted). Use :class:`MetricAccumulator` to
-choose between pixel-weighted and image-averaged aggregates over a data set.
+choose between pixel-weighted and image-averaged aggregates over a data set. Both take
+other ``thresholds`` for bad@t (default :data:`BAD_THRESHOLDS`).
 
 An empty pixel set is not an error: every metric is NaN and ``valid_pixels`` is 0.
 A NaN prediction on a counted pixel makes EPE/RMSE NaN and counts as bad / D1.
@@ -32,9 +33,19 @@ def _bad_key(t: float) -> str:
     return f"bad{t:g}"  # 0.5 -> "bad0.5", 1.0 -> "bad1"
 
 
-METRIC_KEYS: tuple[str, ...] = (
-    "epe", *(_bad_key(t) for t in BAD_THRESHOLDS), "d1", "rmse",
-)
+def metric_keys(thresholds: tuple[float, ...] = BAD_THRESHOLDS) -> tuple[str, ...]:
+    """The keys of a metrics dict with these bad@t thresholds, in order."""
+    return ("epe", *(_bad_key(t) for t in thresholds), "d1", "rmse")
+
+
+METRIC_KEYS: tuple[str, ...] = metric_keys()
+
+
+def _check_thresholds(thresholds: tuple[float, ...]) -> tuple[float, ...]:
+    thresholds = tuple(float(t) for t in thresholds)
+    if not thresholds or any(not t > 0 for t in thresholds):
+        raise ValueError(f"bad@t thresholds must be positive pixels, got {thresholds}")
+    return thresholds
 
 
 def _to_numpy(x: ArrayLike) -> np.ndarray:
@@ -45,11 +56,12 @@ def _to_numpy(x: ArrayLike) -> np.ndarray:
     return np.asarray(x)
 
 
-def _region_sums(err: np.ndarray, gt: np.ndarray, region: np.ndarray) -> dict[str, float]:
+def _region_sums(err: np.ndarray, gt: np.ndarray, region: np.ndarray,
+                 thresholds: tuple[float, ...]) -> dict[str, float]:
     """Sufficient statistics of one pixel set; summing them pools pixels exactly."""
     e, g = err[region], gt[region]
     sums = {"n": float(e.size), "abs": float(e.sum()), "sq": float((e * e).sum())}
-    for t in BAD_THRESHOLDS:
+    for t in thresholds:
         # "not <= t" rather than "> t": strict threshold, and a NaN error counts as bad.
         sums[_bad_key(t)] = float(np.count_nonzero(~(e <= t)))
     d1_ok = (e <= D1_ABS_PX) | (e <= D1_REL * np.abs(g))
@@ -57,12 +69,12 @@ def _region_sums(err: np.ndarray, gt: np.ndarray, region: np.ndarray) -> dict[st
     return sums
 
 
-def _metrics_from_sums(s: dict[str, float]) -> dict[str, float]:
+def _metrics_from_sums(s: dict[str, float], thresholds: tuple[float, ...]) -> dict[str, float]:
     n = s["n"]
     if n == 0:
-        return {k: math.nan for k in METRIC_KEYS}
+        return {k: math.nan for k in metric_keys(thresholds)}
     out = {"epe": s["abs"] / n}
-    for t in BAD_THRESHOLDS:
+    for t in thresholds:
         out[_bad_key(t)] = 100.0 * s[_bad_key(t)] / n
     out["d1"] = 100.0 * s["d1"] / n
     out["rmse"] = math.sqrt(s["sq"] / n)
@@ -74,7 +86,8 @@ def _suffixed(metrics: dict[str, float], suffix: str) -> dict[str, float]:
 
 
 def _image_sums(
-    pred: ArrayLike, gt: ArrayLike, valid: ArrayLike | None, noc: ArrayLike | None
+    pred: ArrayLike, gt: ArrayLike, valid: ArrayLike | None, noc: ArrayLike | None,
+    thresholds: tuple[float, ...],
 ) -> tuple[dict[str, float], dict[str, float] | None]:
     """Sums over all valid pixels and (if ``noc`` is given) over non-occluded ones."""
     p, g = _to_numpy(pred).astype(np.float64), _to_numpy(gt).astype(np.float64)
@@ -88,17 +101,19 @@ def _image_sums(
             raise ValueError(f"{name} mask {_to_numpy(m).shape} must match gt {g.shape}")
     if valid is not None:
         region &= _to_numpy(valid).astype(bool)
-    all_sums = _region_sums(err, g, region)
+    all_sums = _region_sums(err, g, region, thresholds)
     noc_sums = None
     if noc is not None:
-        noc_sums = _region_sums(err, g, region & _to_numpy(noc).astype(bool))
+        noc_sums = _region_sums(err, g, region & _to_numpy(noc).astype(bool), thresholds)
     return all_sums, noc_sums
 
 
-def _summary(all_sums: dict[str, float], noc_sums: dict[str, float] | None) -> dict[str, float]:
-    out: dict[str, float] = {**_metrics_from_sums(all_sums), "valid_pixels": int(all_sums["n"])}
+def _summary(all_sums: dict[str, float], noc_sums: dict[str, float] | None,
+             thresholds: tuple[float, ...]) -> dict[str, float]:
+    out: dict[str, float] = {**_metrics_from_sums(all_sums, thresholds),
+                             "valid_pixels": int(all_sums["n"])}
     if noc_sums is not None:
-        out.update(_suffixed(_metrics_from_sums(noc_sums), "_noc"))
+        out.update(_suffixed(_metrics_from_sums(noc_sums, thresholds), "_noc"))
         out["valid_pixels_noc"] = int(noc_sums["n"])
     return out
 
@@ -108,6 +123,7 @@ def disparity_metrics(
     gt: ArrayLike,
     valid: ArrayLike | None = None,
     noc: ArrayLike | None = None,
+    thresholds: tuple[float, ...] = BAD_THRESHOLDS,
 ) -> dict[str, float]:
     """Metrics of a predicted disparity against ground truth, both in pixels.
 
@@ -116,14 +132,16 @@ def disparity_metrics(
         gt: same shape; +inf, NaN or <= 0 marks a pixel without ground truth.
         valid: optional bool mask, same shape; False pixels are ignored.
         noc: optional bool mask of non-occluded pixels; adds the ``*_noc`` keys.
+        thresholds: the t of the bad@t shares, in px.
 
     Returns:
-        ``epe`` (px), ``bad0.5`` .. ``bad5`` (% with error > t px), ``d1`` (% with error
-        > 3 px and > 5 % of |GT|), ``rmse`` (px), ``valid_pixels`` (count); with ``noc``
-        also ``epe_noc`` .. ``rmse_noc`` and ``valid_pixels_noc``. NaN metrics (and a 0
-        count) when no pixel qualifies.
+        ``epe`` (px), ``bad0.5`` .. ``bad5`` (% with error > t px; one key per threshold),
+        ``d1`` (% with error > 3 px and > 5 % of |GT|), ``rmse`` (px), ``valid_pixels``
+        (count); with ``noc`` also ``epe_noc`` .. ``rmse_noc`` and ``valid_pixels_noc``.
+        NaN metrics (and a 0 count) when no pixel qualifies.
     """
-    return _summary(*_image_sums(pred, gt, valid, noc))
+    thresholds = _check_thresholds(thresholds)
+    return _summary(*_image_sums(pred, gt, valid, noc, thresholds), thresholds)
 
 
 class MetricAccumulator:
@@ -132,10 +150,12 @@ class MetricAccumulator:
     ``aggregate("pixel")`` pools the pixels of all images (every pixel weighs the same,
     so large images dominate); ``aggregate("image")`` averages the per-image metrics
     (every image weighs the same; images without valid pixels are skipped). Both add
-    ``valid_pixels`` (total) and ``images`` (number of images added).
+    ``valid_pixels`` (total) and ``images`` (number of images added). ``thresholds`` are
+    the t of the bad@t shares.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, thresholds: tuple[float, ...] = BAD_THRESHOLDS) -> None:
+        self.thresholds = _check_thresholds(thresholds)
         self._all: list[dict[str, float]] = []
         self._noc: list[dict[str, float]] = []
 
@@ -156,7 +176,7 @@ class MetricAccumulator:
                          None if valid is None else valid[i],
                          None if noc is None else noc[i])
             return
-        all_sums, noc_sums = _image_sums(pred, gt, valid, noc)
+        all_sums, noc_sums = _image_sums(pred, gt, valid, noc, self.thresholds)
         self._all.append(all_sums)
         if noc_sums is not None:
             self._noc.append(noc_sums)
@@ -166,21 +186,24 @@ class MetricAccumulator:
         if weighting not in ("pixel", "image"):
             raise ValueError(f"weighting must be 'pixel' or 'image', got {weighting!r}")
         reduce = _pool if weighting == "pixel" else _image_mean
-        out = {**reduce(self._all), "valid_pixels": int(sum(s["n"] for s in self._all))}
+        t = self.thresholds
+        out = {**reduce(self._all, t), "valid_pixels": int(sum(s["n"] for s in self._all))}
         if self._noc:
-            out.update(_suffixed(reduce(self._noc), "_noc"))
+            out.update(_suffixed(reduce(self._noc, t), "_noc"))
             out["valid_pixels_noc"] = int(sum(s["n"] for s in self._noc))
         out["images"] = len(self._all)
         return out
 
 
-def _pool(sums: list[dict[str, float]]) -> dict[str, float]:
-    keys = ("n", "abs", "sq", *(_bad_key(t) for t in BAD_THRESHOLDS), "d1")
-    return _metrics_from_sums({k: sum(s[k] for s in sums) for k in keys})
+def _pool(sums: list[dict[str, float]], thresholds: tuple[float, ...]) -> dict[str, float]:
+    keys = ("n", "abs", "sq", *(_bad_key(t) for t in thresholds), "d1")
+    return _metrics_from_sums({k: sum(s[k] for s in sums) for k in keys}, thresholds)
 
 
-def _image_mean(sums: list[dict[str, float]]) -> dict[str, float]:
-    per_image = [_metrics_from_sums(s) for s in sums if s["n"] > 0]
+def _image_mean(sums: list[dict[str, float]], thresholds: tuple[float, ...]
+                ) -> dict[str, float]:
+    keys = metric_keys(thresholds)
+    per_image = [_metrics_from_sums(s, thresholds) for s in sums if s["n"] > 0]
     if not per_image:
-        return {k: math.nan for k in METRIC_KEYS}
-    return {k: float(np.mean([m[k] for m in per_image])) for k in METRIC_KEYS}
+        return {k: math.nan for k in keys}
+    return {k: float(np.mean([m[k] for m in per_image])) for k in keys}

@@ -124,3 +124,22 @@ def test_aggregate_empty_and_bad_weighting():
     assert math.isnan(acc.aggregate("pixel")["epe"]) and acc.aggregate("image")["images"] == 0
     with pytest.raises(ValueError):
         acc.aggregate("median")  # type: ignore[arg-type]
+
+
+def test_other_thresholds_replace_the_bad_keys_in_both_aggregates():
+    gt = np.full((1, 4), 10.0)
+    acc = MetricAccumulator(thresholds=(2, 8))
+    acc.add(gt + np.array([[0.0, 3.0, 9.0, 20.0]]), gt)  # errors 0, 3, 9, 20
+    acc.add(np.array([[10.0]]), np.array([[1.0]]))  # error 9
+    for weighting, bad2, bad8 in (("pixel", 80.0, 60.0), ("image", 87.5, 75.0)):
+        m = acc.aggregate(weighting)
+        assert {"bad2", "bad8"} <= set(m) and "bad1" not in m and "bad0.5" not in m
+        assert m["bad2"] == pytest.approx(bad2) and m["bad8"] == pytest.approx(bad8)
+    single = disparity_metrics(gt + 9.0, gt, thresholds=(8,))
+    assert single["bad8"] == 100.0 and "bad2" not in single
+
+
+@pytest.mark.parametrize("thresholds", [(), (0.0,), (-1.0, 2.0), (float("nan"),)])
+def test_thresholds_must_be_positive(thresholds):
+    with pytest.raises(ValueError, match="positive"):
+        MetricAccumulator(thresholds=thresholds)

@@ -19,14 +19,14 @@ def _tune_module():
     return module
 
 
-def test_pool_gives_pixel_weighted_epe_and_bad_shares() -> None:
-    pool = _tune_module().Pool()
+def test_rows_pool_pixels_and_include_the_band_share() -> None:
+    tune = _tune_module()
+    acc = tune.MetricAccumulator(tune.THRESHOLDS)
     gt = np.array([[1.0, 2.0, np.inf, 0.0]], dtype=np.float32)  # inf and 0: not counted
-    pool.add(np.array([[1.5, 12.0, 5.0, 9.0]], dtype=np.float32), gt)  # errors 0.5, 10
-    pool.add(np.array([[4.0]], dtype=np.float32), np.array([[1.0]], dtype=np.float32))  # 3
-    assert pool.n == 3 and abs(pool.abs - 13.5) < 1e-6
-    assert pool.bad == {1.0: 2, 2.0: 2, 8.0: 1}
-    assert pool.row().split() == ["4.500", "66.67", "66.67", "33.33"]
+    acc.add(np.array([[1.5, 12.0, 5.0, 9.0]], dtype=np.float32), gt)  # errors 0.5, 10
+    acc.add(np.array([[4.0]], dtype=np.float32), np.array([[1.0]], dtype=np.float32))  # 3
+    # pooled over 3 pixels: EPE 13.5 / 3; > 1 px and > 2 px: 2 of 3; > 8 px: 1 of 3
+    assert tune.pooled_row(acc).split() == ["4.500", "66.67", "66.67", "33.33"]
 
 
 def test_sharp_scenes_are_the_cluttered_ones_without_camera_effects() -> None:
