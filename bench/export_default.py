@@ -12,6 +12,10 @@ stages' lines.
 
     python bench/export_default.py runs/default [--scenes 8]
     python bench/export_default.py runs/default2 --continues model/weights/default.json
+
+`--blend W` (with `--continues`) ships a weight average of the two stages instead,
+(1 - W) * the shipped default + W * the run, for a run that improves some tuning sets and
+not others; the stage's summary records the weight and the hash of the weights averaged in.
 """
 
 from __future__ import annotations
@@ -70,6 +74,7 @@ STAGE_KEYS = (
     "texture_digest",
     "wall_clock",
     "gate_threshold_history",
+    "blend",
 )
 
 
@@ -135,6 +140,22 @@ def chain_stages(previous: dict, current: dict) -> dict:
     }
 
 
+def blend_weights(model, other, weight: float) -> None:
+    """In place: each floating-point tensor of `model` becomes (1 - weight) * other's +
+    weight * its own (fp32 arithmetic, whatever either stores); other tensors stay."""
+    if not 0.0 < weight <= 1.0:
+        raise ValueError(f"blend weight must be in (0, 1], got {weight}")
+    if type(model.config) is not type(other.config) or model.config != other.config:
+        raise ValueError("blend: the two models have different configs")
+    theirs = other.state_dict()
+    blended = {
+        k: (theirs[k].float() * (1.0 - weight) + v.float() * weight).to(v.dtype)
+        if v.is_floating_point() else v
+        for k, v in model.state_dict().items()
+    }
+    model.load_state_dict(blended)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -145,7 +166,15 @@ def main() -> None:
         default=None,
         help="default.json of the model this run started from (--init)",
     )
+    parser.add_argument(
+        "--blend",
+        type=float,
+        default=None,
+        help="ship (1 - W) * the continued default + W * this run's weights",
+    )
     args = parser.parse_args()
+    if args.blend is not None and args.continues is None:
+        parser.error("--blend needs --continues (the default whose weights are averaged in)")
     model = load_model(args.run / "checkpoint.pt")
     summary = summarise_log(args.run)
     earlier, stage = [], 1
@@ -156,6 +185,12 @@ def main() -> None:
         earlier = [
             json.dumps({"stage": 1, **json.loads(x)}) for x in LOG_SUMMARY.read_text().splitlines()
         ]
+        if args.blend is not None:
+            try:
+                blend_weights(model, load_model(DEFAULT_CHECKPOINT), args.blend)
+            except ValueError as err:
+                parser.error(str(err))
+            summary["blend"] = {"weight": args.blend, "with_sha256": previous.get("sha256")}
         summary = chain_stages(previous, summary)
         stream = scene_stream(summary["stages"][-1])
         repeats = [i + 1 for i, st in enumerate(summary["stages"][:-1])

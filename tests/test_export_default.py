@@ -89,3 +89,27 @@ def test_a_recorded_texture_digest_outlives_its_folder(tmp_path):
     assert export.unique_pairs([first, moved]) == 80  # the same images: one stream
     unrecorded = {k: v for k, v in moved.items() if k != "texture_digest"}
     assert export.unique_pairs([first, unrecorded]) == 160  # only the path is left to compare
+
+
+def test_blend_averages_floating_tensors_and_rejects_bad_weights():
+    import pytest
+    import torch
+
+    from model import load_model
+
+    export = _export_module()
+    torch.manual_seed(0)
+    mine, other = load_model("random:tiny"), load_model("random:tiny")
+    before = {k: v.clone() for k, v in mine.state_dict().items()}
+    theirs = other.state_dict()
+    export.blend_weights(mine, other, 0.25)
+    after = mine.state_dict()
+    floats = [k for k, v in before.items() if v.is_floating_point()]
+    assert floats and any(not torch.equal(before[k], theirs[k]) for k in floats)
+    for k in floats:
+        torch.testing.assert_close(after[k], 0.75 * theirs[k] + 0.25 * before[k])
+    for bad in (0.0, -0.5, 1.5):
+        with pytest.raises(ValueError, match="blend weight"):
+            export.blend_weights(mine, other, bad)
+    with pytest.raises(ValueError, match="different configs"):
+        export.blend_weights(mine, load_model("random:small"), 0.5)
