@@ -145,7 +145,7 @@ def blend_weights(model, other, weight: float) -> None:
     weight * its own (fp32 arithmetic, whatever either stores); other tensors stay."""
     if not 0.0 < weight <= 1.0:
         raise ValueError(f"blend weight must be in (0, 1], got {weight}")
-    if type(model.config) is not type(other.config) or model.config != other.config:
+    if model.config != other.config:
         raise ValueError("blend: the two models have different configs")
     theirs = other.state_dict()
     blended = {
@@ -190,7 +190,8 @@ def main() -> None:
                 blend_weights(model, load_model(DEFAULT_CHECKPOINT), args.blend)
             except ValueError as err:
                 parser.error(str(err))
-            summary["blend"] = {"weight": args.blend, "with_sha256": previous.get("sha256")}
+            summary["blend"] = {"weight": args.blend,
+                                "with_sha256": file_sha256(DEFAULT_CHECKPOINT)}
         summary = chain_stages(previous, summary)
         stream = scene_stream(summary["stages"][-1])
         repeats = [i + 1 for i, st in enumerate(summary["stages"][:-1])

@@ -6,6 +6,11 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+import torch
+
+from model import load_model
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -92,11 +97,6 @@ def test_a_recorded_texture_digest_outlives_its_folder(tmp_path):
 
 
 def test_blend_averages_floating_tensors_and_rejects_bad_weights():
-    import pytest
-    import torch
-
-    from model import load_model
-
     export = _export_module()
     torch.manual_seed(0)
     mine, other = load_model("random:tiny"), load_model("random:tiny")
