@@ -14,8 +14,10 @@ stages' lines.
     python bench/export_default.py runs/default2 --continues model/weights/default.json
 
 `--blend W` (with `--continues`) ships a weight average of the two stages instead,
-(1 - W) * the shipped default + W * the run, for a run that improves some tuning sets and
+(1 - W) * the continued default + W * the run, for a run that improves some tuning sets and
 not others; the stage's summary records the weight and the hash of the weights averaged in.
+The continued default is the files beside its summary (X.json: X.safetensors and
+X_log_summary.jsonl), and its weights must match the hash that summary records.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import torch
 from model import Predictor, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
 from model.data.evalsets import synthetic_pairs
+from model.data.io import atomic_write_bytes
 from model.metrics import MetricAccumulator
 
 
@@ -140,6 +143,30 @@ def chain_stages(previous: dict, current: dict) -> dict:
     }
 
 
+def continued_default(summary_path: Path, blend: bool) -> tuple[dict, Path, Path]:
+    """The summary of the default a run continued, with the weights and log summary beside
+    it (X.json -> X.safetensors, X_log_summary.jsonl); ValueError saying what is missing or
+    does not match, before anything heavy loads."""
+    if not summary_path.is_file():
+        raise ValueError(f"--continues {summary_path}: no such file (give the default.json "
+                         "of the model the run started from)")
+    try:
+        previous = json.loads(summary_path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--continues {summary_path} is not valid JSON: {err}") from None
+    weights = summary_path.with_suffix(".safetensors")
+    log_summary = summary_path.with_name(f"{summary_path.stem}_log_summary.jsonl")
+    needed = [log_summary] + ([weights] if blend else [])
+    missing = [str(p) for p in needed if not p.is_file()]
+    if missing:
+        raise ValueError(f"--continues {summary_path}: missing {', '.join(missing)} beside it")
+    if blend and previous.get("sha256") and file_sha256(weights) != previous["sha256"]:
+        raise ValueError(f"--blend: {weights} does not match the sha256 that {summary_path} "
+                         f"records ({previous['sha256'][:12]}...): those are not the weights "
+                         "the summary describes")
+    return previous, weights, log_summary
+
+
 def blend_weights(model, other, weight: float) -> None:
     """In place: each floating-point tensor of `model` becomes (1 - weight) * other's +
     weight * its own (fp32 arithmetic, whatever either stores); other tensors stay."""
@@ -175,23 +202,29 @@ def main() -> None:
     args = parser.parse_args()
     if args.blend is not None and args.continues is None:
         parser.error("--blend needs --continues (the default whose weights are averaged in)")
+    if args.blend is not None and not 0.0 < args.blend <= 1.0:
+        parser.error(f"--blend must be in (0, 1] (the run's share), got {args.blend}")
+    if args.continues is not None:
+        try:
+            previous, continued_weights, continued_log = continued_default(
+                args.continues, blend=args.blend is not None)
+        except ValueError as err:
+            parser.error(str(err))
     model = load_model(args.run / "checkpoint.pt")
     summary = summarise_log(args.run)
     earlier, stage = [], 1
     if args.continues is not None:
-        previous = json.loads(args.continues.read_text())
         stage = len(previous.get("stages", [None])) + 1
         # lines without a stage come from the first run, logged before stages existed
-        earlier = [
-            json.dumps({"stage": 1, **json.loads(x)}) for x in LOG_SUMMARY.read_text().splitlines()
-        ]
+        earlier = [json.dumps({"stage": 1, **json.loads(x)})
+                   for x in continued_log.read_text().splitlines()]
         if args.blend is not None:
             try:
-                blend_weights(model, load_model(DEFAULT_CHECKPOINT), args.blend)
+                blend_weights(model, load_model(continued_weights), args.blend)
             except ValueError as err:
                 parser.error(str(err))
             summary["blend"] = {"weight": args.blend,
-                                "with_sha256": file_sha256(DEFAULT_CHECKPOINT)}
+                                "with_sha256": file_sha256(continued_weights)}
         summary = chain_stages(previous, summary)
         stream = scene_stream(summary["stages"][-1])
         repeats = [i + 1 for i, st in enumerate(summary["stages"][:-1])
@@ -231,8 +264,9 @@ def main() -> None:
         training=json.dumps({k: v for k, v in summary.items() if k != "config"}),
     )
     summary["sha256"] = file_sha256(DEFAULT_CHECKPOINT)
-    DEFAULT_CHECKPOINT.with_suffix(".json").write_text(json.dumps(summary, indent=2))
-    LOG_SUMMARY.write_text("\n".join(log_lines) + "\n")
+    atomic_write_bytes(DEFAULT_CHECKPOINT.with_suffix(".json"),
+                       (json.dumps(summary, indent=2) + "\n").encode())
+    atomic_write_bytes(LOG_SUMMARY, ("\n".join(log_lines) + "\n").encode())
     print(
         f"held-out EPE fp32 weights {epe32:.3f}, fp16 weights {epe16:.3f} -> stored "
         f"{summary['stored_dtype']}; {DEFAULT_CHECKPOINT} "

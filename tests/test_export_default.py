@@ -113,3 +113,28 @@ def test_blend_averages_floating_tensors_and_rejects_bad_weights():
             export.blend_weights(mine, other, bad)
     with pytest.raises(ValueError, match="different configs"):
         export.blend_weights(mine, load_model("random:small"), 0.5)
+
+
+def test_continued_default_is_the_files_beside_its_summary_and_must_match_its_hash(tmp_path):
+    export = _export_module()
+    summary = tmp_path / "mine.json"
+    weights, log = tmp_path / "mine.safetensors", tmp_path / "mine_log_summary.jsonl"
+    with pytest.raises(ValueError, match="no such file"):
+        export.continued_default(summary, blend=False)
+    summary.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        export.continued_default(summary, blend=False)
+    weights.write_bytes(b"weights")
+    summary.write_text(json.dumps({"sha256": export.file_sha256(weights)}))
+    with pytest.raises(ValueError, match="mine_log_summary.jsonl"):
+        export.continued_default(summary, blend=False)
+    log.write_text("{}\n")
+    previous, got_weights, got_log = export.continued_default(summary, blend=True)
+    assert (got_weights, got_log) == (weights, log) and previous["sha256"]
+    weights.write_bytes(b"other weights")  # no longer the file the summary describes
+    assert export.continued_default(summary, blend=False)[1] == weights  # hash only for --blend
+    with pytest.raises(ValueError, match="does not match the sha256"):
+        export.continued_default(summary, blend=True)
+    weights.unlink()
+    with pytest.raises(ValueError, match="missing .*mine.safetensors"):
+        export.continued_default(summary, blend=True)
