@@ -223,8 +223,10 @@ def main() -> None:
                 blend_weights(model, load_model(continued_weights), args.blend)
             except ValueError as err:
                 parser.error(str(err))
+            # continued_default checked the file against the summary's hash, where it has one
             summary["blend"] = {"weight": args.blend,
-                                "with_sha256": file_sha256(continued_weights)}
+                                "with_sha256": previous.get("sha256")
+                                or file_sha256(continued_weights)}
         summary = chain_stages(previous, summary)
         stream = scene_stream(summary["stages"][-1])
         repeats = [i + 1 for i, st in enumerate(summary["stages"][:-1])
