@@ -10,17 +10,21 @@ reports. Four sets, all outside the training streams and the benchmark's scenes:
   sharp      the same scenes without the per-view camera effects (noise, blur, gain);
   textures   the training textures' crops (`model/recipes/textures`) warped by a known
              smooth disparity field, as the benchmark warps its photographs.
+The cluttered, sharp and texture sets take the recipe's texture folder, or --texture-dir: to
+compare weights trained on a grown folder with earlier ones on the earlier sets, give a
+copy of the folder as it was.
 Each set prints EPE, bad@1, bad@2 and bad@8 (the share beyond the refinement's band) for
 the network, each refinement setting and SGBM.
 
     python bench/tune_refine.py [--checkpoint PATH] [--cache preds.npz] [--precision fp32]
                                 [--refine '{}' '{"filter_radius": 13}' ...] [--sets ...]
-                                [--no-sgbm]
+                                [--texture-dir DIR] [--no-sgbm]
 
 --refine takes RefineConfig overrides as JSON, one setting per argument (default: the
 shipped settings; none: the network and SGBM only). --cache keeps the network's
 predictions in an .npz, so that settings can be compared without running the network
-again; a cache made from other weights or at another --precision is refused.
+again; a cache made from other weights, at another --precision or for other pairs (the
+cluttered and texture sets change with the texture folder) is refused.
 """
 
 from __future__ import annotations
@@ -45,32 +49,47 @@ TEXTURES = Path(__file__).resolve().parents[1] / "model" / "recipes" / "textures
 THRESHOLDS = (1.0, 2.0, 8.0)
 
 
-def cluttered_pairs(count: int, sharp: bool, start: int = 30_000) -> list[EvalPair]:
+def cluttered_pairs(count: int, sharp: bool, start: int = 30_000,
+                    textures: Path = TEXTURES) -> list[EvalPair]:
     config = SyntheticConfig(height=480, width=736, max_disparity=64.0, min_layers=10,
                              max_layers=20, thin_prob=0.5, hole_prob=0.5,
-                             texture_dir=str(TEXTURES), texture_image_prob=0.7,
+                             texture_dir=str(textures), texture_image_prob=0.7,
                              photometric=not sharp)
     return synthetic_pairs(count, start=start, config=config,
                            name="sharp" if sharp else "cluttered")
 
 
-def texture_pairs() -> list[EvalPair]:
-    files = sorted(p for p in TEXTURES.iterdir() if p.suffix == ".jpg")
+def texture_pairs(textures: Path = TEXTURES) -> list[EvalPair]:
+    files = sorted(p for p in textures.iterdir() if p.suffix == ".jpg")
     return [photo_pair(f"texture:{p.stem}", read_image(p), seed=500 + i, width=384,
                        max_disparity=24.0) for i, p in enumerate(files)]
 
 
-def tuning_sets() -> dict[str, list[EvalPair]]:
+def tuning_sets(textures: Path = TEXTURES) -> dict[str, list[EvalPair]]:
+    if not textures.is_dir() or not any(p.suffix == ".jpg" for p in textures.iterdir()):
+        raise ValueError(f"{textures} is not a folder of .jpg textures: give --texture-dir "
+                         "a texture folder (as python -m model.data.textures writes one)")
     return {"synthetic": synthetic_pairs(8, 384, 768, start=20_000),
-            "cluttered": cluttered_pairs(8, sharp=False),
-            "sharp": cluttered_pairs(8, sharp=True),
-            "textures": texture_pairs()}
+            "cluttered": cluttered_pairs(8, sharp=False, textures=textures),
+            "sharp": cluttered_pairs(8, sharp=True, textures=textures),
+            "textures": texture_pairs(textures)}
 
 
 def pooled_row(acc: MetricAccumulator) -> str:
     """Pixel-pooled EPE and bad@t of everything in `acc`, as one printed row."""
     m = acc.aggregate("pixel")
     return f"{m['epe']:7.3f}" + "".join(f"{m[f'bad{t:g}']:8.2f}" for t in acc.thresholds)
+
+
+def sets_digest(sets: dict[str, list[EvalPair]]) -> str:
+    """Content hash of the pairs' views: a cache holds the predictions of these pairs only."""
+    digest = hashlib.sha256()
+    for name, pairs in sets.items():
+        digest.update(name.encode())
+        for pair in pairs:
+            digest.update(np.ascontiguousarray(pair.left).tobytes())
+            digest.update(np.ascontiguousarray(pair.right).tobytes())
+    return digest.hexdigest()
 
 
 def predictions(sets: dict[str, list[EvalPair]], checkpoint: str | None, precision: str,
@@ -81,17 +100,16 @@ def predictions(sets: dict[str, list[EvalPair]], checkpoint: str | None, precisi
         b"".join(p.detach().float().numpy().tobytes() for p in model.parameters())).hexdigest()
     digest = f"{digest} {precision}"
     keys = {name: [f"{name}/{i}" for i in range(len(pairs))] for name, pairs in sets.items()}
+    pairs_digest = sets_digest(sets)
     if cache is not None and cache.exists():
         stored = np.load(cache)
         if str(stored["digest"]) != digest:
             raise SystemExit(f"{cache} holds predictions of other weights or another "
                              "precision: delete it or give another --cache")
-        missing = [k for ks in keys.values() for k in ks
-                   if k not in stored.files or f"{k}/u" not in stored.files]
-        if missing:
-            raise SystemExit(f"{cache} has no prediction for {len(missing)} pairs (first "
-                             f"{missing[0]}): it was made for other sets or by an older "
-                             "version; delete it or give another --cache")
+        if "sets" not in stored.files or str(stored["sets"]) != pairs_digest:
+            raise SystemExit(f"{cache} holds predictions of other pairs (the texture folder "
+                             "or the sets' definitions have changed since, or an older "
+                             "version made it): delete it or give another --cache")
         return {name: [(stored[k], stored[f"{k}/u"]) for k in ks] for name, ks in keys.items()}
     predictor = Predictor(model, device="cpu", precision=precision)
     preds = {}
@@ -104,7 +122,7 @@ def predictions(sets: dict[str, list[EvalPair]], checkpoint: str | None, precisi
             for k, (d, u) in zip(ks, preds[name], strict=True):
                 arrays[k], arrays[f"{k}/u"] = d, u
         tmp = cache.with_name(cache.name + ".part.npz")
-        np.savez_compressed(tmp, digest=np.array(digest), **arrays)
+        np.savez_compressed(tmp, digest=np.array(digest), sets=np.array(pairs_digest), **arrays)
         tmp.replace(cache)
     return preds
 
@@ -119,6 +137,9 @@ def main() -> None:
     parser.add_argument("--sets", nargs="*", default=None, help="default: all four")
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
                         help="the network's (the cache records it)")
+    parser.add_argument("--texture-dir", type=Path, default=TEXTURES,
+                        help="texture folder of the cluttered, sharp and texture sets "
+                        "(default: the recipe's, model/recipes/textures)")
     parser.add_argument("--no-sgbm", action="store_true")
     args = parser.parse_args()
 
@@ -136,7 +157,10 @@ def main() -> None:
         overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
         configs.append((text, RefineConfig(**overrides)))
 
-    sets = tuning_sets()
+    try:
+        sets = tuning_sets(args.texture_dir)
+    except ValueError as err:
+        raise SystemExit(f"--texture-dir: {err}") from None
     if args.sets:
         missing = set(args.sets) - set(sets)
         if missing:

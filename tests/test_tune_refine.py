@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -40,8 +41,37 @@ def test_sharp_scenes_are_the_cluttered_ones_without_camera_effects() -> None:
 
 
 def test_texture_pairs_warp_the_training_textures_only() -> None:
+    from model.data.textures import TEXTURE_SOURCES
+
     pairs = _tune_module().texture_pairs()
     names = {p.name.split(":")[1].rsplit("-", 1)[0] for p in pairs}
-    assert len(pairs) == 40 and names <= {"brick", "grass", "gravel", "camera", "coins", "cell",
-                                          "retina", "hubble_deep_field", "text", "ihc"}
+    assert names == {Path(source).stem for source in TEXTURE_SOURCES}
+    assert len(pairs) == 4 * len(TEXTURE_SOURCES)  # the folder's 4 crops of each
     assert all(p.left.shape == (256, 384, 3) for p in pairs)
+
+
+def test_cache_serves_its_own_pairs_only(tmp_path) -> None:
+    tune = _tune_module()
+    pairs = tune.synthetic_pairs(2, 64, 128, start=20_000)
+    cache = tmp_path / "preds.npz"
+    made = tune.predictions({"synthetic": pairs[:1]}, None, "fp32", cache)
+    again = tune.predictions({"synthetic": pairs[:1]}, None, "fp32", cache)
+    np.testing.assert_array_equal(made["synthetic"][0][0], again["synthetic"][0][0])
+    assert made["synthetic"][0][0].shape == (64, 128)
+    # same set name and size, other views (as a changed texture folder gives): refused
+    with pytest.raises(SystemExit, match="other pairs"):
+        tune.predictions({"synthetic": pairs[1:]}, None, "fp32", cache)
+    with pytest.raises(SystemExit, match="other weights or another precision"):
+        tune.predictions({"synthetic": pairs[:1]}, None, "bf16", cache)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["preds.npz"]  # no partial file
+
+
+def test_texture_dir_picks_the_folder_of_the_texture_sets(tmp_path) -> None:
+    tune = _tune_module()
+    for name in ("brick-0.jpg", "text-1.jpg"):
+        (tmp_path / name).write_bytes((tune.TEXTURES / name).read_bytes())
+    pairs = tune.texture_pairs(tmp_path)
+    assert [p.name for p in pairs] == ["texture:brick-0", "texture:text-1"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="not a folder of .jpg textures"):
+        tune.tuning_sets(tmp_path / "empty")

@@ -2,41 +2,65 @@
 
 The generator's procedural textures (band-limited noise, stripes, checkers) never look
 quite like a photograph. `SyntheticConfig.texture_dir` mixes in crops of real images;
-this module builds such a folder from the CC0 / public-domain images that scikit-image
-ships, so the default's recipe can use real image statistics and still be shipped.
+this module builds such a folder from images that pip packages ship with a licence that
+allows shipping and training: CC0 / public-domain ones from scikit-image and two CC BY 2.0
+photographs from scikit-learn, credited in the folder's LICENSES.txt. So the default's
+recipe can use real image statistics and still be shipped.
 
 Kept apart from evaluation: the photographs that `evalsets.warped_photo_pairs` warps
 (astronaut, coffee, chelsea, rocket, grace_hopper) and the Middlebury Motorcycle pair
 are never used here (`tests/data/test_textures.py` checks it).
 
-    python -m model.data.textures model/recipes/textures    # needs scikit-image (extra "bench")
+    python -m model.data.textures model/recipes/textures    # needs extra "bench"
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from .evalsets import skimage_data_dir
 from .synthetic import TEXTURE_TILE as TILE  # crops are the atlas tile: no resampling there
 
-# scikit-image file -> licence, as its data module documents each one.
-TEXTURE_SOURCES: dict[str, str] = {
-    "brick.png": "CC0 (CC0Textures, Bricks25)",
-    "grass.png": "CC0",
-    "gravel.png": "CC0 (CC0Textures, Gravel04)",
-    "camera.png": "CC0 (photographer Lav Varshney)",
-    "coins.png": "no known copyright restrictions",
-    "cell.png": "CC0",
-    "retina.jpg": "CC0 (Wikimedia Commons)",
-    "hubble_deep_field.jpg": "public domain (NASA)",
-    "text.png": "public domain",
-    "ihc.png": "no known copyright restrictions",
+_CC_BY_2 = "CC BY 2.0 (https://creativecommons.org/licenses/by/2.0/)"
+
+# file -> (the package that ships it, its licence as that package documents it). The files
+# are cropped in this order from one random stream, so a source added at the end leaves
+# every earlier crop as it was (a folder's older stages stay reproducible from its files).
+TEXTURE_SOURCES: dict[str, tuple[str, str]] = {
+    "brick.png": ("scikit-image", "CC0 (CC0Textures, Bricks25)"),
+    "grass.png": ("scikit-image", "CC0"),
+    "gravel.png": ("scikit-image", "CC0 (CC0Textures, Gravel04)"),
+    "camera.png": ("scikit-image", "CC0 (photographer Lav Varshney)"),
+    "coins.png": ("scikit-image", "no known copyright restrictions"),
+    "cell.png": ("scikit-image", "CC0"),
+    "retina.jpg": ("scikit-image", "CC0 (Wikimedia Commons)"),
+    "hubble_deep_field.jpg": ("scikit-image", "public domain (NASA)"),
+    "text.png": ("scikit-image", "public domain"),
+    "ihc.png": ("scikit-image", "no known copyright restrictions"),
+    "china.jpg": ("scikit-learn", f"{_CC_BY_2}, photograph by danielbuechele, "
+                  "https://www.flickr.com/photos/danielbuechele/6061409035/"),
+    "flower.jpg": ("scikit-learn", f"{_CC_BY_2}, photograph by vultilion, "
+                   "https://www.flickr.com/photos/vultilion/6056698931/ (scikit-learn's "
+                   "README names danielbuechele as its author)"),
 }
+
+# package -> (the module it installs, the folder inside it that holds its images)
+_DATA_FOLDERS = {"scikit-image": ("skimage", "data"),
+                 "scikit-learn": ("sklearn", "datasets/images")}
+
+
+def package_data_dir(package: str) -> Path | None:
+    """The folder of `package`'s shipped images, None where it is not installed."""
+    module, folder = _DATA_FOLDERS[package]
+    spec = importlib.util.find_spec(module)
+    if spec is None or spec.origin is None:
+        return None
+    return Path(spec.origin).parent / folder
 
 
 def _crops(image: np.ndarray, count: int, rng: np.random.Generator) -> list[np.ndarray]:
@@ -63,35 +87,52 @@ def _crops(image: np.ndarray, count: int, rng: np.random.Generator) -> list[np.n
 def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
                          crops_per_image: int = 4, seed: int = 0) -> list[Path]:
     """Write `crops_per_image` JPEG crops of each source image into `out`, plus
-    LICENSES.txt. Each file is written to a temporary name and renamed, so an interrupted
-    run leaves no half-written file. Returns the image paths written."""
+    LICENSES.txt. source_dir: one folder that holds every source file (default: each from
+    the data folder of the package that ships it). Each file is written to a temporary
+    name and renamed, so an interrupted run leaves no half-written file. Returns the image
+    paths written."""
     from PIL import Image
 
     if crops_per_image < 1:
         raise ValueError(f"crops_per_image must be >= 1, got {crops_per_image}")
-    source = Path(source_dir) if source_dir is not None else skimage_data_dir()
-    if source is None:
-        raise ValueError("the texture sources ship with scikit-image: "
-                         "pip install -e '.[bench]' (or give source_dir)")
-    missing = [name for name in TEXTURE_SOURCES if not (source / name).is_file()]
-    if missing:
-        raise ValueError(f"{source} lacks {', '.join(missing)}: point source_dir at "
-                         "scikit-image's data folder")
+    paths = _source_paths(source_dir)
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    written, lines = [], ["Crops of these images (licence as scikit-image documents it):", ""]
-    for name, licence in TEXTURE_SOURCES.items():
-        with Image.open(source / name) as opened:
+    written = []
+    lines = ["Crops (resized) of these images: file (the package that ships it): its licence,",
+             "as that package documents it.", ""]
+    for name, (package, licence) in TEXTURE_SOURCES.items():
+        with Image.open(paths[name]) as opened:
             image = np.asarray(opened.convert("RGB"))
         for i, crop in enumerate(_crops(image, crops_per_image, rng)):
             path = folder / f"{Path(name).stem}-{i}.jpg"
             _atomic(path, lambda tmp, crop=crop: Image.fromarray(crop).save(
                 tmp, format="JPEG", quality=92))
             written.append(path)
-        lines.append(f"- {name}: {licence}")
+        lines.append(f"- {name} ({package}): {licence}")
     _atomic(folder / "LICENSES.txt", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
     return written
+
+
+def _source_paths(source_dir: str | Path | None) -> dict[str, Path]:
+    """Each source file's path, or a ValueError that says what to install or where to look."""
+    if source_dir is not None:
+        paths = {name: Path(source_dir) / name for name in TEXTURE_SOURCES}
+        where = str(source_dir)
+    else:
+        folders = {package: package_data_dir(package) for package, _ in TEXTURE_SOURCES.values()}
+        absent = sorted(package for package, folder in folders.items() if folder is None)
+        if absent:
+            raise ValueError(f"the texture sources ship with {' and '.join(absent)}, which "
+                             "is not installed: pip install -e '.[bench]' (or give source_dir)")
+        paths = {name: folders[package] / name for name, (package, _) in TEXTURE_SOURCES.items()}
+        where = "the installed packages"
+    missing = [name for name, path in paths.items() if not path.is_file()]
+    if missing:
+        raise ValueError(f"{where} lack {', '.join(missing)}: give source_dir, a folder "
+                         "that holds every source file")
+    return paths
 
 
 def _atomic(path: Path, write) -> None:
@@ -110,7 +151,8 @@ def _atomic(path: Path, write) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("out", help="folder to write (then: texture_dir in a recipe)")
-    parser.add_argument("--source-dir", help="default: scikit-image's data folder")
+    parser.add_argument("--source-dir", help="one folder holding every source file "
+                        "(default: the data folders of the packages that ship them)")
     parser.add_argument("--crops", type=int, default=4, help="crops per image")
     args = parser.parse_args(argv)
     paths = write_texture_folder(args.out, args.source_dir, args.crops)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from model.data import textures
 from model.data.evalsets import EVAL_PHOTOS
 from model.data.synthetic import SyntheticConfig, SyntheticStereo
 from model.data.textures import TEXTURE_SOURCES, TILE, write_texture_folder
@@ -22,7 +23,7 @@ def test_sources_are_not_evaluation_images():
 
 
 def _fake_sources(folder: Path) -> None:
-    """Stand-ins for the scikit-image files: various sizes, grey and colour."""
+    """Stand-ins for the packages' files: various sizes, grey and colour."""
     rng = np.random.default_rng(0)
     for i, name in enumerate(TEXTURE_SOURCES):
         h, w = (300 + 40 * i, 500 - 20 * i)
@@ -43,7 +44,8 @@ def test_write_texture_folder_crops_every_source(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == sorted(
         [p.name for p in written] + ["LICENSES.txt"])  # no temporary files left
     licences = (out / "LICENSES.txt").read_text()
-    assert all(f"{name}: {lic}" in licences for name, lic in TEXTURE_SOURCES.items())
+    assert all(f"{name} ({package}): {lic}" in licences
+               for name, (package, lic) in TEXTURE_SOURCES.items())
     # the generator takes the folder as is
     gen = SyntheticStereo(SyntheticConfig(height=64, width=128, texture_dir=str(out)))
     assert gen._images == len(written)
@@ -59,11 +61,49 @@ def test_missing_source_is_named(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_missing_package_is_named(tmp_path, monkeypatch):
+    monkeypatch.setattr(textures, "package_data_dir",
+                        lambda package: None if package == "scikit-learn" else tmp_path)
+    with pytest.raises(ValueError, match=r"scikit-learn, which is not installed.*\[bench\]"):
+        write_texture_folder(tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_each_source_is_read_from_its_package(tmp_path, monkeypatch):
+    folders = {"scikit-image": tmp_path / "skimage", "scikit-learn": tmp_path / "sklearn"}
+    for folder in folders.values():
+        folder.mkdir()
+    _fake_sources(tmp_path)
+    for name, (package, _) in TEXTURE_SOURCES.items():
+        (tmp_path / name).rename(folders[package] / name)
+    monkeypatch.setattr(textures, "package_data_dir", folders.get)
+    written = write_texture_folder(tmp_path / "out", crops_per_image=1)
+    assert [p.stem for p in written] == [f"{Path(n).stem}-0" for n in TEXTURE_SOURCES]
+
+
+def test_sources_added_at_the_end_leave_earlier_crops_unchanged(tmp_path, monkeypatch):
+    source = tmp_path / "src"
+    source.mkdir()
+    _fake_sources(source)
+    full = write_texture_folder(tmp_path / "full", source, crops_per_image=2)
+    monkeypatch.setattr(textures, "TEXTURE_SOURCES", dict(list(TEXTURE_SOURCES.items())[:-2]))
+    fewer = write_texture_folder(tmp_path / "fewer", source, crops_per_image=2)
+    assert len(fewer) == len(full) - 4
+    assert all(p.read_bytes() == (tmp_path / "full" / p.name).read_bytes() for p in fewer)
+
+
+def test_attribution_licences_name_their_author_and_source():
+    for name, (_, licence) in TEXTURE_SOURCES.items():
+        if licence.startswith("CC BY"):
+            assert "creativecommons.org/licenses/by/" in licence, name
+            assert "photograph by " in licence and "https://www.flickr.com/" in licence, name
+
+
 def test_shipped_folder_holds_only_listed_sources():
     folder = ROOT / "model" / "recipes" / "textures"
     stems = {Path(name).stem for name in TEXTURE_SOURCES}
     images = [p for p in folder.iterdir() if p.suffix == ".jpg"]
-    assert images and all(p.stem.rsplit("-", 1)[0] in stems for p in images)
+    assert images and {p.stem.rsplit("-", 1)[0] for p in images} == stems
     assert (folder / "LICENSES.txt").is_file()
     recipe = json.loads((ROOT / "model" / "recipes" / "default-stage4.json").read_text())
     assert recipe["texture_dir"] == "model/recipes/textures"
