@@ -23,7 +23,6 @@ X_log_summary.jsonl), and its weights must match the hash that summary records.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import platform
 import tempfile
@@ -36,6 +35,7 @@ from model import Predictor, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
 from model.data.evalsets import synthetic_pairs
 from model.data.io import atomic_write_bytes
+from model.data.textures import folder_digest
 from model.metrics import MetricAccumulator
 
 
@@ -60,7 +60,7 @@ def summarise_log(run: Path) -> dict:
         "validation": [{"step": r["step"], **r["val"]} for r in vals],
         "gate_share_last_500": float(np.mean([r["gate"] for r in records[-500:]])),
         "config": cfg,
-        "texture_digest": _folder_digest(cfg.get("texture_dir")),
+        "texture_digest": folder_digest(cfg.get("texture_dir")),
     }
 
 
@@ -93,17 +93,6 @@ def log_summary_lines(run: Path, stage: int) -> list[str]:
     return lines
 
 
-def _folder_digest(folder: str | None) -> str | None:
-    """Content hash of a texture folder (the same images under another path are the same
-    scenes); the path itself when the folder is gone."""
-    if folder is None or not Path(folder).is_dir():
-        return folder
-    digest = hashlib.sha256()
-    for f in sorted(p for p in Path(folder).rglob("*") if p.is_file()):
-        digest.update(f.relative_to(folder).as_posix().encode() + f.read_bytes())
-    return digest.hexdigest()
-
-
 def scene_stream(stage: dict) -> tuple:
     """What defines the sequence of training pairs of a stage: sample i of every stage with
     the same stream is the same pair (model.data.batches: the scene seed is a function of
@@ -113,7 +102,7 @@ def scene_stream(stage: dict) -> tuple:
     config = stage.get("config", {})
     crop = tuple(config.get("crop") or ())
     max_disparity = config.get("max_disparity") or (crop[1] / 6 if crop else None)
-    textures = stage.get("texture_digest") or _folder_digest(config.get("texture_dir"))
+    textures = stage.get("texture_digest") or folder_digest(config.get("texture_dir"))
     return (config.get("dataset"), config.get("data_root"), config.get("seed", 0), crop,
             float(max_disparity) if max_disparity else None, textures)
 

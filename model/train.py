@@ -27,6 +27,7 @@ from torch import nn
 from .checkpoint import PROJECT_LICENCE, build_model, load_model, save_checkpoint
 from .config import get_preset
 from .data.batches import BatchPlan, DatasetBatches, SyntheticBatches
+from .data.textures import folder_digest
 from .layers import emulated_precision
 from .losses import LossConfig, unitt_loss
 from .masking import MaskingConfig, variable_ratio_mask
@@ -272,11 +273,17 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
                                   betas=cfg.betas)
     scaler = torch.amp.GradScaler("cuda", enabled=cfg.precision == "fp16")
     start_step = 0
+    textures = folder_digest(cfg.texture_dir) if cfg.dataset == "synthetic" else None
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}; start without "
                                     "--resume or point --out at the run to continue")
         state = torch.load(ckpt_path, map_location=device, weights_only=True)
+        if state.get("texture_digest", textures) != textures:  # older checkpoints: unknown
+            raise ValueError(f"--resume: the texture folder {cfg.texture_dir} is not the one "
+                             f"the run in {out_dir} began with (its files have changed), so "
+                             "the run would not continue its stream of scenes: restore the "
+                             "folder as it was, or start a new run in another --out")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scaler.load_state_dict(state["scaler"])
@@ -300,7 +307,8 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
             atomic_torch_save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                                "scaler": scaler.state_dict(), "step": step,
                                "config": cfg.to_dict(), "model_config": model.config.to_dict(),
-                               "rng": torch.get_rng_state()}, ckpt_path)
+                               "texture_digest": textures, "rng": torch.get_rng_state()},
+                              ckpt_path)
 
     step = start_step
     with StopRequest().installed() as stop:

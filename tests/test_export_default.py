@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from model import load_model
+from model.data.textures import folder_digest
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -89,7 +90,7 @@ def test_a_recorded_texture_digest_outlives_its_folder(tmp_path):
     config = json.loads((run / "config.json").read_text())
     (run / "config.json").write_text(json.dumps({**config, "texture_dir": str(folder)}))
     first = export.summarise_log(run)
-    assert first["texture_digest"] == export._folder_digest(str(folder)) != str(folder)
+    assert first["texture_digest"] == folder_digest(str(folder)) != str(folder)
     moved = {**first, "config": {**first["config"], "texture_dir": str(tmp_path / "gone")}}
     assert export.unique_pairs([first, moved]) == 80  # the same images: one stream
     unrecorded = {k: v for k, v in moved.items() if k != "texture_digest"}

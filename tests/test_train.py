@@ -139,6 +139,28 @@ def test_resume_without_checkpoint_says_so(tmp_path):
         train(TrainConfig(out=str(tmp_path), **FAST), resume=True)
 
 
+def test_resume_refuses_a_changed_texture_folder(tmp_path):
+    textures = tmp_path / "textures"
+    textures.mkdir()
+    shipped = Path(__file__).resolve().parents[1] / "model" / "recipes" / "textures"
+    for name in ("brick-0.jpg", "text-1.jpg"):
+        (textures / name).write_bytes((shipped / name).read_bytes())
+    run = tmp_path / "run"
+    cfg = dict(FAST, out=str(run), texture_dir=str(textures))
+    train(TrainConfig(**{**cfg, "steps": 3}))
+    checkpoint, log = (run / "checkpoint.pt").read_bytes(), (run / "log.jsonl").read_text()
+
+    (textures / "grass-0.jpg").write_bytes((shipped / "grass-0.jpg").read_bytes())
+    with pytest.raises(ValueError, match="texture folder .* is not the one the run"):
+        train(TrainConfig(**cfg), resume=True)
+    assert (run / "checkpoint.pt").read_bytes() == checkpoint  # nothing lost or rewritten
+    assert (run / "log.jsonl").read_text() == log
+
+    (textures / "grass-0.jpg").unlink()  # the folder as it was: the run continues
+    train(TrainConfig(**cfg), resume=True)
+    assert [r["step"] for r in read_log(run)] == [1, 2, 3, 4, 5, 6]
+
+
 def test_fp16_on_cpu_is_refused_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="fp16 training needs CUDA.*else fp32"):
         train(TrainConfig(out=str(tmp_path / "run"), device="cpu", **{**FAST, "precision": "fp16"}))

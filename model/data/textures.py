@@ -17,6 +17,7 @@ are never used here (`tests/data/test_textures.py` checks it).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.util
 import os
 import tempfile
@@ -113,6 +114,18 @@ def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
         lines.append(f"- {name} ({package}): {licence}")
     _atomic(folder / "LICENSES.txt", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
     return written
+
+
+def folder_digest(folder: str | Path | None) -> str | None:
+    """Content hash of a texture folder: names and bytes of every file under it, so the
+    same images under another path hash alike and a grown folder does not; the path itself
+    where the folder is gone (None for None)."""
+    if folder is None or not Path(folder).is_dir():
+        return None if folder is None else str(folder)
+    digest = hashlib.sha256()
+    for f in sorted(p for p in Path(folder).rglob("*") if p.is_file()):
+        digest.update(f.relative_to(folder).as_posix().encode() + f.read_bytes())
+    return digest.hexdigest()
 
 
 def _source_paths(source_dir: str | Path | None) -> dict[str, Path]:
