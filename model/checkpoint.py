@@ -13,7 +13,8 @@ import json
 import os
 import pickle
 import re
-import tempfile
+import secrets
+import stat
 from pathlib import Path
 
 import torch
@@ -76,10 +77,14 @@ def save_checkpoint(model: UniTT, path: str | Path, *, provenance: str, licence:
             "hooks": list(model.config.hooks), "provenance": provenance, "licence": licence,
             **extra}
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+    tmp = str(path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp")
+    # os.open with 0o666 honours the umask, unlike tempfile's private 0o600 files; safetensors
+    # writes the file anew (0o600), so its mode is put back before the rename.
+    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
     try:
+        mode = stat.S_IMODE(os.stat(tmp).st_mode)
         save_file(state, tmp, metadata={"unitt": json.dumps(meta)})
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import re
+import stat
 
 import pytest
 import torch
@@ -110,6 +112,17 @@ def test_save_in_bf16(tmp_path) -> None:
     loaded = load_model(path)
     w = model.state_dict()["enc_blocks.0.attn.qkv.weight"]
     assert torch.equal(loaded.state_dict()["enc_blocks.0.attn.qkv.weight"], w.bfloat16().float())
+
+
+def test_saved_file_takes_the_umask_like_any_other(tmp_path) -> None:
+    # tempfile's private 0o600 would hide a trained model from the service's own user
+    old = os.umask(0o022)
+    try:
+        path = save_checkpoint(build_model("tiny"), tmp_path / "m.safetensors",
+                               provenance="p", licence="l")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
 
 
 def test_save_needs_the_safetensors_suffix(tmp_path) -> None:
