@@ -64,24 +64,36 @@ def package_data_dir(package: str) -> Path | None:
     return Path(spec.origin).parent / folder
 
 
+_DRAWS_PER_CROP = 20  # random windows tried for each crop before the image counts as too small
+
+
 def _crops(image: np.ndarray, count: int, rng: np.random.Generator) -> list[np.ndarray]:
-    """`count` TILE-sized crops: first the whole image cover-resized, then random windows
-    at a random scale in [1/2, 1] of the original (never below cover): different texel
-    sizes, different places."""
+    """`count` distinct TILE-sized crops: first the whole image cover-resized, then random
+    windows at a random scale in [1/2, 1] of the original (never below cover): different
+    texel sizes, different places. A window that repeats an earlier crop (an image of the
+    tile's shape at a scale clamped to cover has only one) is drawn again."""
     import cv2
 
     th, tw = TILE
     h, w = image.shape[:2]
     cover = max(th / h, tw / w)
-    out = []
-    for i in range(count):
+    out: list[np.ndarray] = []
+    draws = 0
+    while len(out) < count:
+        i = len(out)
+        if draws == _DRAWS_PER_CROP * count:
+            raise ValueError(f"a {w}x{h} image gave only {i} distinct {tw}x{th} crops in "
+                             f"{draws} draws: ask for fewer crops or use a larger image")
+        draws += 1
         scale = cover if i == 0 else max(cover, float(rng.uniform(0.5, 1.0)))
         size = (max(tw, round(w * scale)), max(th, round(h * scale)))
         resized = cv2.resize(image, size, interpolation=cv2.INTER_AREA if scale < 1
                              else cv2.INTER_CUBIC)
         y0 = int(rng.integers(0, size[1] - th + 1)) if i else (size[1] - th) // 2
         x0 = int(rng.integers(0, size[0] - tw + 1)) if i else (size[0] - tw) // 2
-        out.append(np.ascontiguousarray(resized[y0:y0 + th, x0:x0 + tw]))
+        crop = np.ascontiguousarray(resized[y0:y0 + th, x0:x0 + tw])
+        if not any(np.array_equal(crop, earlier) for earlier in out):
+            out.append(crop)
     return out
 
 

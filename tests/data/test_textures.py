@@ -92,6 +92,21 @@ def test_sources_added_at_the_end_leave_earlier_crops_unchanged(tmp_path, monkey
     assert all(p.read_bytes() == (tmp_path / "full" / p.name).read_bytes() for p in fewer)
 
 
+def test_crops_of_an_image_are_distinct():
+    # 1.25x the tile's shape: a random scale below 0.8 clamps to cover, and that window is
+    # the first crop again (scikit-learn's flower.jpg, 1.67x, gave one before the redraw)
+    image = np.random.default_rng(1).integers(0, 256, (320, 480, 3), dtype=np.uint8)
+    crops = textures._crops(image, 4, np.random.default_rng(0))
+    assert len(crops) == 4 and all(c.shape == (*TILE, 3) for c in crops)
+    assert not any(np.array_equal(crops[i], crops[j]) for i in range(4) for j in range(i))
+
+
+def test_an_image_with_too_few_distinct_crops_is_named():
+    image = np.zeros((*TILE, 3), dtype=np.uint8)  # the tile itself: one crop only
+    with pytest.raises(ValueError, match=r"384x256 image gave only 1 distinct .* fewer crops"):
+        textures._crops(image, 2, np.random.default_rng(0))
+
+
 def test_attribution_licences_name_their_author_and_source():
     for name, (_, licence) in TEXTURE_SOURCES.items():
         if licence.startswith("CC BY"):
@@ -104,6 +119,7 @@ def test_shipped_folder_holds_only_listed_sources():
     stems = {Path(name).stem for name in TEXTURE_SOURCES}
     images = [p for p in folder.iterdir() if p.suffix == ".jpg"]
     assert images and {p.stem.rsplit("-", 1)[0] for p in images} == stems
+    assert len({p.read_bytes() for p in images}) == len(images)  # no crop twice
     assert (folder / "LICENSES.txt").is_file()
     recipe = json.loads((ROOT / "model" / "recipes" / "default-stage4.json").read_text())
     assert recipe["texture_dir"] == "model/recipes/textures"
