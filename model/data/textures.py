@@ -64,7 +64,7 @@ def package_data_dir(package: str) -> Path | None:
     return Path(spec.origin).parent / folder
 
 
-_DRAWS_PER_CROP = 20  # random windows tried for each crop before the image counts as too small
+_DRAWS_PER_CROP = 20  # draws allowed per crop asked for, in all, before an image is too small
 
 
 def _crops(image: np.ndarray, count: int, rng: np.random.Generator) -> list[np.ndarray]:
