@@ -10,19 +10,17 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import pickle
 import re
-import secrets
-import stat
 from pathlib import Path
 
 import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save as safetensors_bytes
 from torch import Tensor
 
 from .config import PRESETS, ModelConfig, get_preset
+from .data.io import atomic_write_bytes
 from .network import UniTT
 
 FORMAT_VERSION = 1
@@ -77,18 +75,8 @@ def save_checkpoint(model: UniTT, path: str | Path, *, provenance: str, licence:
             "hooks": list(model.config.hooks), "provenance": provenance, "licence": licence,
             **extra}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = str(path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp")
-    # os.open with 0o666 honours the umask, unlike tempfile's private 0o600 files; safetensors
-    # writes the file anew (0o600), so its mode is put back before the rename.
-    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
-    try:
-        mode = stat.S_IMODE(os.stat(tmp).st_mode)
-        save_file(state, tmp, metadata={"unitt": json.dumps(meta)})
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    # in memory, then written like every other file (the umask's mode, not safetensors' 0600)
+    atomic_write_bytes(path, safetensors_bytes(state, metadata={"unitt": json.dumps(meta)}))
     return path
 
 

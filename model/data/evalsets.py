@@ -103,12 +103,24 @@ def photo_pair(name: str, photo: np.ndarray, seed: int, width: int = 741,
     return EvalPair(name, left, right, np.where(valid, field, np.inf).astype(np.float32))
 
 
-def skimage_data_dir() -> Path | None:
-    """scikit-image's data folder, None where scikit-image is not installed."""
-    spec = importlib.util.find_spec("skimage")
+# package -> (the module it installs, the folder inside it that holds its images)
+_DATA_FOLDERS = {"scikit-image": ("skimage", "data"),
+                 "scikit-learn": ("sklearn", "datasets/images"),
+                 "matplotlib": ("matplotlib", "mpl-data/sample_data")}
+
+
+def package_data_dir(package: str) -> Path | None:
+    """The folder of `package`'s shipped images, None where it is not installed."""
+    module, folder = _DATA_FOLDERS[package]
+    spec = importlib.util.find_spec(module)
     if spec is None or spec.origin is None:
         return None
-    return Path(spec.origin).parent / "data"
+    return Path(spec.origin).parent / folder
+
+
+def skimage_data_dir() -> Path | None:
+    """scikit-image's data folder, None where scikit-image is not installed."""
+    return package_data_dir("scikit-image")
 
 
 # scikit-image photographs warped for evaluation (never textures: see data/textures.py)
@@ -125,11 +137,9 @@ def photographs() -> dict[str, np.ndarray]:
         for stem in EVAL_PHOTOS:
             if (data / stem).exists():
                 found[stem.split(".")[0]] = read_image(data / stem)
-    spec = importlib.util.find_spec("matplotlib")
-    if spec is not None and spec.origin is not None:
-        hopper = Path(spec.origin).parent / "mpl-data" / "sample_data" / "grace_hopper.jpg"
-        if hopper.exists():
-            found["grace_hopper"] = read_image(hopper)
+    samples = package_data_dir("matplotlib")
+    if samples is not None and (samples / "grace_hopper.jpg").exists():
+        found["grace_hopper"] = read_image(samples / "grace_hopper.jpg")
     return found
 
 

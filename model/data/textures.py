@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib.util
 import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .evalsets import package_data_dir
 from .synthetic import TEXTURE_TILE as TILE  # crops are the atlas tile: no resampling there
 
 _CC_BY_2 = "CC BY 2.0 (https://creativecommons.org/licenses/by/2.0/)"
@@ -49,19 +49,6 @@ TEXTURE_SOURCES: dict[str, tuple[str, str]] = {
                    "https://www.flickr.com/photos/vultilion/6056698931/ (scikit-learn's "
                    "README names danielbuechele as its author)"),
 }
-
-# package -> (the module it installs, the folder inside it that holds its images)
-_DATA_FOLDERS = {"scikit-image": ("skimage", "data"),
-                 "scikit-learn": ("sklearn", "datasets/images")}
-
-
-def package_data_dir(package: str) -> Path | None:
-    """The folder of `package`'s shipped images, None where it is not installed."""
-    module, folder = _DATA_FOLDERS[package]
-    spec = importlib.util.find_spec(module)
-    if spec is None or spec.origin is None:
-        return None
-    return Path(spec.origin).parent / folder
 
 
 _DRAWS_PER_CROP = 20  # draws allowed per crop asked for, in all, before an image is too small
