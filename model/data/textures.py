@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import os
-import tempfile
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
 
 from .evalsets import package_data_dir
+from .io import atomic_write_bytes
 from .synthetic import TEXTURE_TILE as TILE  # crops are the atlas tile: no resampling there
 
 _CC_BY_2 = "CC BY 2.0 (https://creativecommons.org/licenses/by/2.0/)"
@@ -107,11 +107,12 @@ def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
             image = np.asarray(opened.convert("RGB"))
         for i, crop in enumerate(_crops(image, crops_per_image, rng)):
             path = folder / f"{Path(name).stem}-{i}.jpg"
-            _atomic(path, lambda tmp, crop=crop: Image.fromarray(crop).save(
-                tmp, format="JPEG", quality=92))
+            encoded = BytesIO()
+            Image.fromarray(crop).save(encoded, format="JPEG", quality=92)
+            atomic_write_bytes(path, encoded.getvalue())
             written.append(path)
         lines.append(f"- {name} ({package}): {licence}")
-    _atomic(folder / "LICENSES.txt", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
+    atomic_write_bytes(folder / "LICENSES.txt", ("\n".join(lines) + "\n").encode())
     return written
 
 
@@ -145,19 +146,6 @@ def _source_paths(source_dir: str | Path | None) -> dict[str, Path]:
         raise ValueError(f"{where} lack {', '.join(missing)}: give source_dir, a folder "
                          "that holds every source file")
     return paths
-
-
-def _atomic(path: Path, write) -> None:
-    """Call write(tmp_path) on a temporary file beside `path`, then rename it to `path`."""
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    os.chmod(tmp, 0o644)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def main(argv: list[str] | None = None) -> int:
