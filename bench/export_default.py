@@ -96,15 +96,16 @@ def log_summary_lines(run: Path, stage: int) -> list[str]:
 def scene_stream(stage: dict) -> tuple:
     """What defines the sequence of training pairs of a stage: sample i of every stage with
     the same stream is the same pair (model.data.batches: the scene seed is a function of
-    (seed, i); its pixels of the generator settings and the textures). The textures are
-    known by the content hash recorded at the stage's export, where there is one: the
-    folder may have moved, changed or gone since."""
+    (seed, i); its pixels of the generator settings, `scenes` among them, and the
+    textures). The textures are known by the content hash recorded at the stage's export,
+    where there is one: the folder may have moved, changed or gone since."""
     config = stage.get("config", {})
     crop = tuple(config.get("crop") or ())
     max_disparity = config.get("max_disparity") or (crop[1] / 6 if crop else None)
     textures = stage.get("texture_digest") or folder_digest(config.get("texture_dir"))
+    scenes = tuple(sorted((config.get("scenes") or {}).items()))
     return (config.get("dataset"), config.get("data_root"), config.get("seed", 0), crop,
-            float(max_disparity) if max_disparity else None, textures)
+            float(max_disparity) if max_disparity else None, textures, scenes)
 
 
 def unique_pairs(stages: list[dict]) -> int:

@@ -23,6 +23,19 @@ def _crop(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _json_object(text: str) -> dict:
+    import json
+
+    try:
+        value = json.loads(text)
+    except ValueError:
+        value = None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(
+            f'give a JSON object, e.g. \'{{"min_layers": 6}}\', got {text!r}')
+    return value
+
+
 def write_array_file(path: str | Path, values: np.ndarray, colorize: Callable) -> None:
     """.npy / .pfm: raw float32; .png: a colour preview. Written atomically."""
     from .data.io import atomic_write_bytes, write_pfm
@@ -134,9 +147,9 @@ def _load_config_file(path: str) -> dict:
         raise ValueError(f"cannot parse training config {path}: {exc}") from exc
 
 
-_TRAIN_FLAGS = ("preset", "init", "dataset", "data_root", "texture_dir", "steps", "batch_size",
-                "grad_accum", "crop", "lr", "warmup_steps", "precision", "mask_mean",
-                "mask_std", "mask_min", "mask_max", "disparity", "reconstruction",
+_TRAIN_FLAGS = ("preset", "init", "dataset", "data_root", "texture_dir", "scenes", "steps",
+                "batch_size", "grad_accum", "crop", "lr", "warmup_steps", "precision",
+                "mask_mean", "mask_std", "mask_min", "mask_max", "disparity", "reconstruction",
                 "consistency", "gate_threshold", "seed", "device", "val_every", "ckpt_every",
                 "log_every", "threads", "out")
 
@@ -176,6 +189,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    "kitti2015, eth3d, middlebury, folder")
     p.add_argument("--data-root", dest="data_root")
     p.add_argument("--texture-dir", dest="texture_dir", help="images for synthetic textures")
+    p.add_argument("--scenes", type=_json_object,
+                   help='synthetic generator settings as JSON, e.g. \'{"min_layers": 6}\' '
+                   "(model.data.synthetic.SyntheticConfig)")
     p.add_argument("--steps", type=int)
     p.add_argument("--batch-size", dest="batch_size", type=int)
     p.add_argument("--grad-accum", dest="grad_accum", type=int)

@@ -27,6 +27,7 @@ from torch import nn
 from .checkpoint import PROJECT_LICENCE, build_model, load_model, save_checkpoint
 from .config import get_preset
 from .data.batches import BatchPlan, DatasetBatches, SyntheticBatches
+from .data.synthetic import check_scene_overrides
 from .data.textures import folder_digest
 from .layers import emulated_precision
 from .losses import LossConfig, unitt_loss
@@ -51,6 +52,7 @@ class TrainConfig:
     data_root: str | None = None
     texture_dir: str | None = None  # extra textures for the synthetic generator
     max_disparity: float | None = None  # synthetic scenes; None: width / 6
+    scenes: dict = field(default_factory=dict)  # other SyntheticConfig settings, e.g. layers
     steps: int = 1000
     batch_size: int = 8
     grad_accum: int = 1
@@ -92,6 +94,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.dataset != "synthetic" and not self.data_root:
             raise ValueError(f"dataset {self.dataset!r} needs --data-root DIR")
+        if self.scenes and self.dataset != "synthetic":
+            raise ValueError(f"scenes sets the synthetic generator, which dataset "
+                             f"{self.dataset!r} does not use: drop it or train on synthetic")
+        check_scene_overrides(self.scenes)
         MaskingConfig(self.mask_mean, self.mask_std, self.mask_min, self.mask_max)  # validates
 
     @classmethod
@@ -214,7 +220,8 @@ def make_model(cfg: TrainConfig) -> UniTT:
 
 def make_batches(cfg: TrainConfig, plan: BatchPlan, device: torch.device):
     if cfg.dataset == "synthetic":
-        return SyntheticBatches(cfg.crop, plan, device, cfg.texture_dir, cfg.max_disparity)
+        return SyntheticBatches(cfg.crop, plan, device, cfg.texture_dir, cfg.max_disparity,
+                                cfg.scenes)
     return DatasetBatches(cfg.dataset, cfg.data_root, cfg.crop, plan)
 
 
@@ -284,6 +291,12 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
                              f"the run in {out_dir} began with (its files have changed), so "
                              "the run would not continue its stream of scenes: restore the "
                              "folder as it was, or start a new run in another --out")
+        began_with = state.get("config", {}).get("scenes", {})
+        if began_with != cfg.scenes:
+            raise ValueError(f"--resume: the run in {out_dir} began with scenes {began_with}, "
+                             f"not {cfg.scenes}, so it would not continue its stream of "
+                             "scenes: resume with the same scenes, or start a new run in "
+                             "another --out")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scaler.load_state_dict(state["scaler"])

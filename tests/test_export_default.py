@@ -79,6 +79,10 @@ def test_unique_pairs_count_a_repeated_pair_stream_once(tmp_path):
     assert export.unique_pairs(same) == 300 + 200  # b is its own stream; a: 200 of 100, 200
     chained = export.chain_stages({"stages": same[:1]}, same[1])
     assert chained["pairs_seen"] == 400 and chained["unique_pairs"] == 400  # now distinct
+    busy = stage(100, texture_dir=str(a), scenes={"min_layers": 8})
+    assert export.unique_pairs([same[0], busy]) == 200  # other scenes from the same seeds
+    assert export.unique_pairs([same[0], {**busy, "config": {**busy["config"], "scenes": {}}}]) \
+        == 100  # no settings: the stream as before the field existed
 
 
 def test_a_recorded_texture_digest_outlives_its_folder(tmp_path):

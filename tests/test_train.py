@@ -110,6 +110,48 @@ def test_bad_configs_say_what_to_fix(change, message):
         TrainConfig(**{**FAST, **change})
 
 
+@pytest.mark.parametrize("scenes, message", [
+    ({"min_layer": 6}, r"unknown generator settings \['min_layer'\]; known: .*'min_layers'"),
+    ({"width": 512}, r"cannot set \['width'\]: use the run's crop"),
+    ({"thin_prob": 1.5}, "thin_prob is a probability"),
+    ({"min_layers": "six"}, "wrong type"),
+    ([6], "mapping of generator settings"),
+])
+def test_bad_scene_settings_say_what_to_fix(scenes, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**FAST, scenes=scenes)
+
+
+def test_scene_settings_need_the_synthetic_generator():
+    with pytest.raises(ValueError, match="scenes sets the synthetic generator"):
+        TrainConfig(**FAST, dataset="folder", data_root="x", scenes={"min_layers": 6})
+
+
+def test_scene_settings_reach_the_generator():
+    from model.data.batches import BatchPlan, SyntheticBatches
+
+    plan = BatchPlan(batch_size=2, seed=3)
+    plain = SyntheticBatches((64, 128), plan, torch.device("cpu"))
+    busy = SyntheticBatches((64, 128), plan, torch.device("cpu"),
+                            scenes={"min_layers": 10, "max_layers": 10, "photometric": False})
+    assert busy.generator.config.min_layers == 10 and not busy.generator.config.photometric
+    assert plain.generator.config.min_layers == 4
+    assert not torch.equal(busy(0)["left"], plain(0)["left"])  # other scenes, same seeds
+
+
+def test_resume_refuses_other_scene_settings(tmp_path):
+    run = tmp_path / "run"
+    cfg = dict(FAST, out=str(run), scenes={"min_layers": 6, "max_layers": 14})
+    train(TrainConfig(**{**cfg, "steps": 3}))
+    checkpoint = (run / "checkpoint.pt").read_bytes()
+    with pytest.raises(ValueError, match="began with scenes .*'min_layers': 6.*not \\{\\}"):
+        train(TrainConfig(**{**cfg, "scenes": {}}), resume=True)
+    assert (run / "checkpoint.pt").read_bytes() == checkpoint
+    train(TrainConfig(**cfg), resume=True)
+    assert [r["step"] for r in read_log(run)] == [1, 2, 3, 4, 5, 6]
+    assert json.loads((run / "config.json").read_text())["scenes"]["max_layers"] == 14
+
+
 def test_unknown_config_fields_are_listed():
     with pytest.raises(ValueError, match="unknown training config fields \\['bogus'\\]"):
         TrainConfig.from_dict({"bogus": 1})
@@ -188,6 +230,18 @@ def test_cli_train_with_config_file_and_flags(tmp_path, capsys):
     log = read_log(tmp_path / "run")
     assert len(log) == 3 and "consistency" not in log[0]
     assert (tmp_path / "run" / "model.safetensors").exists()
+
+
+def test_cli_train_scenes_flag(tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["train", "--preset", "tiny", "--steps", "1", "--batch-size", "1", "--crop",
+            "64x128", "--precision", "fp32", "--out", str(run)]
+    assert cli_main([*args, "--scenes", '{"thin_prob": 0.5}']) == 0
+    assert json.loads((run / "config.json").read_text())["scenes"] == {"thin_prob": 0.5}
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main([*args, "--scenes", "thin_prob=0.5"])
+    assert exit_info.value.code == 2
+    assert "give a JSON object" in capsys.readouterr().err
 
 
 def test_cli_train_bad_config_file_exits_2(tmp_path, capsys):

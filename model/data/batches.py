@@ -49,14 +49,16 @@ def single_thread() -> Iterator[None]:
 
 
 class SyntheticBatches:
-    """Procedural scenes from model.data.synthetic at the training crop."""
+    """Procedural scenes from model.data.synthetic at the training crop; `scenes` overrides
+    other SyntheticConfig settings (layers, thin and holed shapes, photo-texture share...)."""
 
     def __init__(self, crop: tuple[int, int], plan: BatchPlan, device: torch.device,
-                 texture_dir: str | None = None, max_disparity: float | None = None) -> None:
+                 texture_dir: str | None = None, max_disparity: float | None = None,
+                 scenes: dict | None = None) -> None:
         from .synthetic import SyntheticConfig, SyntheticStereo
 
         config = SyntheticConfig(height=crop[0], width=crop[1], texture_dir=texture_dir,
-                                 max_disparity=max_disparity)
+                                 max_disparity=max_disparity, **(scenes or {}))
         self.generator = SyntheticStereo(config, device=device)
         self.plan = plan
 

@@ -30,7 +30,7 @@ from __future__ import annotations
 import colorsys
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -97,6 +97,30 @@ class SyntheticConfig:
     def disparity_limit(self) -> float:
         """The largest disparity in a scene, px."""
         return float(self.max_disparity) if self.max_disparity else self.width / 6.0
+
+
+# SyntheticConfig fields a training run sets from its own crop, texture_dir and max_disparity
+_RUN_FIELDS = ("height", "width", "texture_dir", "max_disparity")
+
+
+def check_scene_overrides(scenes: dict) -> None:
+    """ValueError saying what to fix unless `scenes` is a valid set of SyntheticConfig
+    overrides for a training run (any field but those the run sets itself)."""
+    if not isinstance(scenes, dict):
+        raise ValueError(f"scenes must be a mapping of generator settings, e.g. "
+                         f'{{"min_layers": 6}}, got {scenes!r}')
+    settable = sorted({f.name for f in fields(SyntheticConfig)} - set(_RUN_FIELDS))
+    own = sorted(set(scenes) & set(_RUN_FIELDS))
+    if own:
+        raise ValueError(f"scenes cannot set {own}: use the run's crop, texture_dir and "
+                         "max_disparity instead")
+    unknown = sorted(set(scenes) - set(settable))
+    if unknown:
+        raise ValueError(f"scenes: unknown generator settings {unknown}; known: {settable}")
+    try:
+        SyntheticConfig(**scenes)
+    except TypeError as err:  # a value of the wrong type, compared in __post_init__
+        raise ValueError(f"scenes {scenes}: a setting has the wrong type ({err})") from None
 
 
 class _Draw:

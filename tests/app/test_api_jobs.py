@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 
 import pytest
@@ -156,6 +157,8 @@ def test_unknown_job(job_app):
         ({"dataset": "kitti2015", "data_root": "/etc"}, ["outside the data root"]),
         ({"dataset": "folder", "data_root": "missing"}, ["not a folder"]),
         ({"texture_dir": "/tmp"}, ["outside the data root"]),
+        ({"scenes": {"min_layer": 6}}, ["unknown generator settings", "min_layers"]),
+        ({"scenes": {"hole_prob": 2}}, ["hole_prob is a probability"]),
         ({"preset": "huge"}, ["huge"]),
         ({"init": "job:doesnotexist"}, ["unknown model id"]),
         ({"precision": "fp64"}, ["precision"]),
@@ -170,6 +173,13 @@ def test_invalid_job_configs(job_app, body, words):
         for word in words:
             assert word.lower() in detail.lower(), detail
         assert client.get("/jobs", headers=AUTH).json()["jobs"] == []
+
+
+def test_scene_settings_reach_the_trainer_config(job_app):
+    with job_app() as client:
+        job_id = _submit(client, scenes={"min_layers": 8, "photometric": False})
+        config = client.app.state.jobs.job_dir(job_id) / "job_config.json"
+        assert json.loads(config.read_text())["scenes"] == {"min_layers": 8, "photometric": False}
 
 
 def test_dataset_symlink_escaping_the_data_root(job_app, tmp_path):
