@@ -114,7 +114,10 @@ def test_bad_configs_say_what_to_fix(change, message):
     ({"min_layer": 6}, r"unknown generator settings \['min_layer'\]; known: .*'min_layers'"),
     ({"width": 512}, r"cannot set \['width'\]: use the run's crop"),
     ({"thin_prob": 1.5}, "thin_prob is a probability"),
-    ({"min_layers": "six"}, "wrong type"),
+    ({"min_layers": "six"}, "min_layers must be a whole number, got 'six'"),
+    ({"min_layers": 6.5}, "min_layers must be a whole number"),
+    ({"photometric": 1}, "photometric must be true or false"),
+    ({"thin_prob": True}, "thin_prob must be a number"),
     ([6], "mapping of generator settings"),
 ])
 def test_bad_scene_settings_say_what_to_fix(scenes, message):

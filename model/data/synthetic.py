@@ -117,10 +117,15 @@ def check_scene_overrides(scenes: dict) -> None:
     unknown = sorted(set(scenes) - set(settable))
     if unknown:
         raise ValueError(f"scenes: unknown generator settings {unknown}; known: {settable}")
-    try:
-        SyntheticConfig(**scenes)
-    except TypeError as err:  # a value of the wrong type, compared in __post_init__
-        raise ValueError(f"scenes {scenes}: a setting has the wrong type ({err})") from None
+    kinds = {f.name: f.type for f in fields(SyntheticConfig)}  # "int", "float", "bool"
+    for name, value in scenes.items():
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        ok, wanted = {"bool": (isinstance(value, bool), "true or false"),
+                      "int": (number and isinstance(value, int), "a whole number"),
+                      "float": (number, "a number")}.get(kinds[name], (True, ""))
+        if not ok:
+            raise ValueError(f"scenes: {name} must be {wanted}, got {value!r}")
+    SyntheticConfig(**scenes)  # the ranges
 
 
 class _Draw:
