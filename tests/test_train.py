@@ -146,10 +146,11 @@ def test_resume_refuses_other_scene_settings(tmp_path):
     run = tmp_path / "run"
     cfg = dict(FAST, out=str(run), scenes={"min_layers": 6, "max_layers": 14})
     train(TrainConfig(**{**cfg, "steps": 3}))
-    checkpoint = (run / "checkpoint.pt").read_bytes()
+    kept = {name: (run / name).read_bytes() for name in ("checkpoint.pt", "config.json",
+                                                          "log.jsonl")}
     with pytest.raises(ValueError, match="began with scenes .*'min_layers': 6.*not \\{\\}"):
         train(TrainConfig(**{**cfg, "scenes": {}}), resume=True)
-    assert (run / "checkpoint.pt").read_bytes() == checkpoint
+    assert {name: (run / name).read_bytes() for name in kept} == kept  # nothing rewritten
     train(TrainConfig(**cfg), resume=True)
     assert [r["step"] for r in read_log(run)] == [1, 2, 3, 4, 5, 6]
     assert json.loads((run / "config.json").read_text())["scenes"]["max_layers"] == 14
