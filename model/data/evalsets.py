@@ -118,11 +118,6 @@ def package_data_dir(package: str) -> Path | None:
     return Path(spec.origin).parent / folder
 
 
-def skimage_data_dir() -> Path | None:
-    """scikit-image's data folder, None where scikit-image is not installed."""
-    return package_data_dir("scikit-image")
-
-
 # scikit-image photographs warped for evaluation (never textures: see data/textures.py)
 EVAL_PHOTOS = ("astronaut.png", "coffee.png", "chelsea.png", "rocket.jpg")
 
@@ -132,7 +127,7 @@ def photographs() -> dict[str, np.ndarray]:
     from .io import read_image
 
     found: dict[str, np.ndarray] = {}
-    data = skimage_data_dir()
+    data = package_data_dir("scikit-image")
     if data is not None:
         for stem in EVAL_PHOTOS:
             if (data / stem).exists():
@@ -150,7 +145,7 @@ def warped_photo_pairs(seed: int = 0) -> list[EvalPair]:
 
 def real_pairs_with_gt() -> list[EvalPair]:
     """Real stereo pairs with GT found offline (evaluation only)."""
-    data = skimage_data_dir()
+    data = package_data_dir("scikit-image")
     if data is None or not (data / "motorcycle_left.png").exists():
         return []
     from .io import read_image

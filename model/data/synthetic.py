@@ -76,6 +76,14 @@ class SyntheticConfig:
             if not isinstance(value, int) or value <= 0 or value % 32:
                 raise ValueError(f"SyntheticConfig.{name} must be a positive multiple of 32 "
                                  f"(the network works on 32-pixel blocks), got {value!r}")
+        for f in fields(self):  # the kinds the generator computes with ("int", "float", "bool")
+            value = getattr(self, f.name)
+            number = isinstance(value, int | float) and not isinstance(value, bool)
+            ok, wanted = {"bool": (isinstance(value, bool), "true or false"),
+                          "int": (number and isinstance(value, int), "a whole number"),
+                          "float": (number, "a number")}.get(f.type, (True, ""))
+            if not ok:
+                raise ValueError(f"SyntheticConfig.{f.name} must be {wanted}, got {value!r}")
         if self.max_disparity is not None and not 0 < self.max_disparity < self.width:
             raise ValueError(f"SyntheticConfig.max_disparity must be in (0, width={self.width}) "
                              f"px or None for width / 6, got {self.max_disparity!r}")
@@ -117,15 +125,7 @@ def check_scene_overrides(scenes: dict) -> None:
     unknown = sorted(set(scenes) - set(settable))
     if unknown:
         raise ValueError(f"scenes: unknown generator settings {unknown}; known: {settable}")
-    kinds = {f.name: f.type for f in fields(SyntheticConfig)}  # "int", "float", "bool"
-    for name, value in scenes.items():
-        number = isinstance(value, int | float) and not isinstance(value, bool)
-        ok, wanted = {"bool": (isinstance(value, bool), "true or false"),
-                      "int": (number and isinstance(value, int), "a whole number"),
-                      "float": (number, "a number")}.get(kinds[name], (True, ""))
-        if not ok:
-            raise ValueError(f"scenes: {name} must be {wanted}, got {value!r}")
-    SyntheticConfig(**scenes)  # the ranges
+    SyntheticConfig(**scenes)  # the values: their kinds and ranges
 
 
 class _Draw:

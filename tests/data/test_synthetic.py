@@ -179,6 +179,7 @@ def test_texture_dir_images_become_textures(tmp_path) -> None:
     (dict(width=96.0), "width"), (dict(max_disparity=0.0), "max_disparity"),
     (dict(min_layers=5, max_layers=2), "min_layers"), (dict(ground_prob=1.5), "probability"),
     (dict(texture_dir="/nonexistent/textures"), "texture_dir"),
+    (dict(min_layers=6.5), "min_layers must be a whole number"),
 ])
 def test_bad_config_says_what_to_fix(overrides, words) -> None:
     with pytest.raises(ValueError, match=words):
