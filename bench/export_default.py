@@ -18,6 +18,9 @@ stages' lines.
 not others; the stage's summary records the weight and the hash of the weights averaged in.
 The continued default is the files beside its summary (X.json: X.safetensors and
 X_log_summary.jsonl), and its weights must match the hash that summary records.
+
+The stored licence is the project's, plus the credit that any stage's texture images ask
+for (the CC BY entries of its texture folder's LICENSES.txt).
 """
 
 from __future__ import annotations
@@ -133,6 +136,24 @@ def chain_stages(previous: dict, current: dict) -> dict:
     }
 
 
+def licence_with_credits(stages: list[dict]) -> str:
+    """The weights' licence, with the credit that their training textures ask for: the
+    attribution (CC BY) entries of each stage's texture folder's LICENSES.txt."""
+    credits: list[str] = []
+    for folder in dict.fromkeys(s.get("config", {}).get("texture_dir") for s in stages):
+        listing = Path(folder) / "LICENSES.txt" if folder else None
+        if listing is None or not listing.is_file():
+            continue
+        for line in listing.read_text().splitlines():
+            entry = line.removeprefix("- ").strip()
+            if ": CC BY" in entry and entry not in credits:
+                credits.append(entry)
+    if not credits:
+        return PROJECT_LICENCE
+    return (f"{PROJECT_LICENCE}; its training textures include crops of images that ask "
+            "for credit: " + "; ".join(credits))
+
+
 def continued_default(summary_path: Path, blend: bool) -> tuple[dict, Path, Path]:
     """The summary of the default a run continued, with the weights and log summary beside
     it (X.json -> X.safetensors, X_log_summary.jsonl); ValueError saying what is missing or
@@ -243,6 +264,8 @@ def main() -> None:
         stored_dtype=str(dtype).removeprefix("torch."),
         machine=f"{platform.machine()} {torch.get_num_threads()} threads, CPU only",
     )
+    licence = licence_with_credits(summary.get("stages") or [summary])
+    summary["licence"] = licence
     recipe = "`unitt train --config model/recipes/default.json`"
     if "stages" in summary:
         recipe += f" then {len(summary['stages']) - 1} continued stage(s)"
@@ -250,7 +273,7 @@ def main() -> None:
         model,
         DEFAULT_CHECKPOINT,
         dtype=dtype,
-        licence=PROJECT_LICENCE,
+        licence=licence,
         provenance=f"embedded default: {recipe}, {summary['steps']} steps, "
         f"{summary['pairs_seen']} synthetic pairs",
         training=json.dumps({k: v for k, v in summary.items() if k != "config"}),

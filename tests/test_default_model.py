@@ -11,6 +11,7 @@ import pytest
 from model import Predictor, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, file_sha256
 from model.data.io import read_image
+from model.data.textures import folder_digest
 
 STATIC = Path(__file__).resolve().parent.parent / "static" / "examples"
 CARD = DEFAULT_CHECKPOINT.with_suffix(".json")
@@ -28,6 +29,20 @@ def test_default_loads_with_its_provenance_and_licence():
     assert "embedded default" in model.metadata["provenance"]
     assert model.metadata["licence"].startswith("MIT")
     assert load_model("default").config == model.config
+
+
+def test_default_licence_credits_the_texture_images_that_ask_for_it():
+    """A stage that trained on the recipe's texture folder as it is now (same content hash)
+    puts that folder's attribution (CC BY) entries into the weights' licence."""
+    folder = Path(__file__).resolve().parent.parent / "model" / "recipes" / "textures"
+    stages = json.loads(CARD.read_text())["stages"]
+    if not any(s.get("texture_digest") == folder_digest(str(folder)) for s in stages):
+        pytest.skip("no shipped stage trained on the texture folder as it is now")
+    credits = [line.removeprefix("- ") for line in
+               (folder / "LICENSES.txt").read_text().splitlines() if ": CC BY" in line]
+    assert credits, "the folder's CC BY photographs should be listed"
+    licence = load_model().metadata["licence"]
+    assert all(entry in licence for entry in credits), licence
 
 
 def test_default_gives_a_finite_disparity_of_the_right_size_on_the_sample_pair():

@@ -143,3 +143,24 @@ def test_continued_default_is_the_files_beside_its_summary_and_must_match_its_ha
     weights.unlink()
     with pytest.raises(ValueError, match="missing .*mine.safetensors"):
         export.continued_default(summary, blend=True)
+
+
+def test_the_licence_carries_the_credit_that_texture_images_ask_for(tmp_path):
+    export = _export_module()
+    folder = tmp_path / "textures"
+    folder.mkdir()
+    (folder / "LICENSES.txt").write_text(
+        "Crops of these images:\n\n"
+        "- brick.png (scikit-image): CC0\n"
+        "- china.jpg (scikit-learn): CC BY 2.0 (https://creativecommons.org/licenses/by/2.0/),"
+        " photograph by someone, https://www.flickr.com/photos/someone/1/\n")
+    plain = {"config": {"texture_dir": None}}
+    textured = {"config": {"texture_dir": str(folder)}}
+    assert export.licence_with_credits([plain]) == export.PROJECT_LICENCE
+    licence = export.licence_with_credits([plain, textured, textured])
+    assert licence.startswith(export.PROJECT_LICENCE)
+    assert licence.count("china.jpg (scikit-learn): CC BY 2.0") == 1  # once, however many stages
+    assert "photograph by someone, https://www.flickr.com/photos/someone/1/" in licence
+    assert "brick.png" not in licence  # CC0 asks for no credit
+    gone = {"config": {"texture_dir": str(tmp_path / "gone")}}
+    assert export.licence_with_credits([gone]) == export.PROJECT_LICENCE
