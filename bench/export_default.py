@@ -138,11 +138,18 @@ def chain_stages(previous: dict, current: dict) -> dict:
 
 def licence_with_credits(stages: list[dict]) -> str:
     """The weights' licence, with the credit that their training textures ask for: the
-    attribution (CC BY) entries of each stage's texture folder's LICENSES.txt."""
+    attribution (CC BY) entries of each stage's texture folder's LICENSES.txt, as the folder
+    is now (a relative folder is looked up from here, then from the repository root)."""
     credits: list[str] = []
     for folder in dict.fromkeys(s.get("config", {}).get("texture_dir") for s in stages):
-        listing = Path(folder) / "LICENSES.txt" if folder else None
-        if listing is None or not listing.is_file():
+        if not folder:
+            continue
+        listing = Path(folder) / "LICENSES.txt"
+        if not listing.is_file() and not listing.is_absolute():
+            listing = Path(__file__).resolve().parent.parent / listing
+        if not listing.is_file():
+            print(f"warning: texture folder {folder} has no LICENSES.txt here: the stored "
+                  "licence cannot credit its images; add their credit by hand")
             continue
         for line in listing.read_text().splitlines():
             entry = line.removeprefix("- ").strip()

@@ -145,7 +145,8 @@ def test_continued_default_is_the_files_beside_its_summary_and_must_match_its_ha
         export.continued_default(summary, blend=True)
 
 
-def test_the_licence_carries_the_credit_that_texture_images_ask_for(tmp_path):
+def test_the_licence_carries_the_credit_that_texture_images_ask_for(tmp_path, capsys,
+                                                                    monkeypatch):
     export = _export_module()
     folder = tmp_path / "textures"
     folder.mkdir()
@@ -164,3 +165,7 @@ def test_the_licence_carries_the_credit_that_texture_images_ask_for(tmp_path):
     assert "brick.png" not in licence  # CC0 asks for no credit
     gone = {"config": {"texture_dir": str(tmp_path / "gone")}}
     assert export.licence_with_credits([gone]) == export.PROJECT_LICENCE
+    assert "cannot credit" in capsys.readouterr().out  # and says so
+    recipe = {"config": {"texture_dir": "model/recipes/textures"}}  # as the recipes name it
+    monkeypatch.chdir(tmp_path)  # found from the repository root, wherever this runs
+    assert "china.jpg (scikit-learn): CC BY 2.0" in export.licence_with_credits([recipe])
