@@ -38,7 +38,7 @@ from model import Predictor, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
 from model.data.evalsets import synthetic_pairs
 from model.data.io import atomic_write_bytes
-from model.data.textures import folder_digest
+from model.data.textures import credits_asked, folder_digest
 from model.metrics import MetricAccumulator
 
 
@@ -151,10 +151,7 @@ def licence_with_credits(stages: list[dict]) -> str:
             print(f"warning: texture folder {folder} has no LICENSES.txt here: the stored "
                   "licence cannot credit its images; add their credit by hand")
             continue
-        for line in listing.read_text().splitlines():
-            entry = line.removeprefix("- ").strip()
-            if ": CC BY" in entry and entry not in credits:
-                credits.append(entry)
+        credits += [entry for entry in credits_asked(listing) if entry not in credits]
     if not credits:
         return PROJECT_LICENCE
     return (f"{PROJECT_LICENCE}; its training textures include crops of images that ask "

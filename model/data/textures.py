@@ -116,6 +116,12 @@ def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
     return written
 
 
+def credits_asked(listing: str | Path) -> list[str]:
+    """The entries of a LICENSES.txt (as written above) whose licence asks for credit (CC BY)."""
+    entries = (line.removeprefix("- ").strip() for line in Path(listing).read_text().splitlines())
+    return [entry for entry in entries if ": CC BY" in entry]
+
+
 def folder_digest(folder: str | Path | None) -> str | None:
     """Content hash of a texture folder: names and bytes of every file under it, so the
     same images under another path hash alike and a grown folder does not; the path itself
