@@ -179,10 +179,11 @@ class JobRequest(BaseModel):
     texture_dir: str | None = Field(
         None, description="Images for synthetic textures, under the data root."
     )
-    scenes: dict[str, bool | int | float] | None = Field(
+    scenes: dict[str, bool | int | float] | list[dict[str, bool | int | float]] | None = Field(
         None,
         description="Synthetic generator settings (model.data.synthetic.SyntheticConfig), "
-        'e.g. {"min_layers": 6, "thin_prob": 0.35}.',
+        'e.g. {"min_layers": 6, "thin_prob": 0.35}, or a list of them to mix: sample i '
+        "comes from entry i mod the list's length.",
     )
     steps: int | None = Field(None, ge=1, le=10_000_000)
     batch_size: int | None = Field(None, ge=1, le=1024)

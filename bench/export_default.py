@@ -38,6 +38,7 @@ from model import Predictor, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
 from model.data.evalsets import synthetic_pairs
 from model.data.io import atomic_write_bytes
+from model.data.synthetic import scene_mixture
 from model.data.textures import credits_asked, folder_digest
 from model.metrics import MetricAccumulator
 
@@ -106,7 +107,8 @@ def scene_stream(stage: dict) -> tuple:
     crop = tuple(config.get("crop") or ())
     max_disparity = config.get("max_disparity") or (crop[1] / 6 if crop else None)
     textures = stage.get("texture_digest") or folder_digest(config.get("texture_dir"))
-    scenes = tuple(sorted((config.get("scenes") or {}).items()))
+    scenes = tuple(tuple(sorted(part.items())) for part in scene_mixture(config.get("scenes")))
+    scenes = scenes[0] if len(scenes) == 1 else scenes  # one mapping: as recorded before lists
     return (config.get("dataset"), config.get("data_root"), config.get("seed", 0), crop,
             float(max_disparity) if max_disparity else None, textures, scenes)
 

@@ -23,16 +23,17 @@ def _crop(text: str) -> tuple[int, int]:
     return h, w
 
 
-def _json_object(text: str) -> dict:
+def _json_scenes(text: str) -> dict | list:
     import json
 
     try:
         value = json.loads(text)
     except ValueError:
         value = None
-    if not isinstance(value, dict):
+    if not isinstance(value, dict | list):
         raise argparse.ArgumentTypeError(
-            f'give a JSON object, e.g. \'{{"min_layers": 6}}\', got {text!r}')
+            f'give a JSON object, e.g. \'{{"min_layers": 6}}\', or a list of them to mix, '
+            f"got {text!r}")
     return value
 
 
@@ -189,9 +190,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    "kitti2015, eth3d, middlebury, folder")
     p.add_argument("--data-root", dest="data_root")
     p.add_argument("--texture-dir", dest="texture_dir", help="images for synthetic textures")
-    p.add_argument("--scenes", type=_json_object,
+    p.add_argument("--scenes", type=_json_scenes,
                    help='synthetic generator settings as JSON, e.g. \'{"min_layers": 6}\' '
-                   "(model.data.synthetic.SyntheticConfig)")
+                   "(model.data.synthetic.SyntheticConfig), or a list of them: sample i "
+                   "comes from entry i mod the list's length")
     p.add_argument("--steps", type=int)
     p.add_argument("--batch-size", dest="batch_size", type=int)
     p.add_argument("--grad-accum", dest="grad_accum", type=int)

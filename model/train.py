@@ -52,7 +52,7 @@ class TrainConfig:
     data_root: str | None = None
     texture_dir: str | None = None  # extra textures for the synthetic generator
     max_disparity: float | None = None  # synthetic scenes; None: width / 6
-    scenes: dict = field(default_factory=dict)  # other SyntheticConfig settings, e.g. layers
+    scenes: dict | list = field(default_factory=dict)  # SyntheticConfig settings, or a mixture
     steps: int = 1000
     batch_size: int = 8
     grad_accum: int = 1

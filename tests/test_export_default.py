@@ -83,6 +83,10 @@ def test_unique_pairs_count_a_repeated_pair_stream_once(tmp_path):
     assert export.unique_pairs([same[0], busy]) == 200  # other scenes from the same seeds
     assert export.unique_pairs([same[0], {**busy, "config": {**busy["config"], "scenes": {}}}]) \
         == 100  # no settings: the stream as before the field existed
+    mixed = {**busy, "config": {**busy["config"], "scenes": [{"min_layers": 8}, {}]}}
+    assert export.unique_pairs([busy, mixed]) == 200  # a mixture is a stream of its own
+    listed = {**busy, "config": {**busy["config"], "scenes": [{"min_layers": 8}]}}
+    assert export.unique_pairs([busy, listed]) == 100  # a list of one: the mapping's stream
 
 
 def test_a_recorded_texture_digest_outlives_its_folder(tmp_path):

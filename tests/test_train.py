@@ -118,7 +118,11 @@ def test_bad_configs_say_what_to_fix(change, message):
     ({"min_layers": 6.5}, "min_layers must be a whole number"),
     ({"photometric": 1}, "photometric must be true or false"),
     ({"thin_prob": True}, "thin_prob must be a number"),
-    ([6], "mapping of generator settings"),
+    ([6], r"scenes\[0\]: scenes must be a mapping of generator settings"),
+    ("busy", "mapping of generator settings, .*or a list of them"),
+    ([], "an empty list mixes nothing"),
+    ([{"min_layers": 6}, {"thin_prob": 2}], r"scenes\[1\]: .*thin_prob is a probability"),
+    ([{}, {"width": 512}], r"scenes\[1\]: scenes cannot set \['width'\]"),
 ])
 def test_bad_scene_settings_say_what_to_fix(scenes, message):
     with pytest.raises(ValueError, match=message):
@@ -137,9 +141,31 @@ def test_scene_settings_reach_the_generator():
     plain = SyntheticBatches((64, 128), plan, torch.device("cpu"))
     busy = SyntheticBatches((64, 128), plan, torch.device("cpu"),
                             scenes={"min_layers": 10, "max_layers": 10, "photometric": False})
-    assert busy.generator.config.min_layers == 10 and not busy.generator.config.photometric
-    assert plain.generator.config.min_layers == 4
+    (generator,) = busy.generators
+    assert generator.config.min_layers == 10 and not generator.config.photometric
+    assert plain.generators[0].config.min_layers == 4
     assert not torch.equal(busy(0)["left"], plain(0)["left"])  # other scenes, same seeds
+
+
+def test_a_scene_mixture_draws_sample_i_from_entry_i_mod_its_length():
+    from model.data.batches import BatchPlan, SyntheticBatches
+
+    plan, cpu = BatchPlan(batch_size=4, seed=5), torch.device("cpu")
+    sparse, busy = {"min_layers": 0, "max_layers": 0}, {"min_layers": 12, "max_layers": 12}
+    mixed = SyntheticBatches((64, 128), plan, cpu, scenes=[sparse, busy])
+    alone = [SyntheticBatches((64, 128), plan, cpu, scenes=part) for part in (sparse, busy)]
+    for step in (0, 3):  # sample ids 0-3 and 12-15: even ones sparse, odd ones busy
+        got, want = mixed(step), [batches(step) for batches in alone]
+        for key in ("left", "right", "disparity", "valid"):
+            for j in range(4):
+                assert torch.equal(got[key][j], want[j % 2][key][j]), (step, key, j)
+    held = mixed.held_out(3, start=1)  # held-out scene 1 + j, from entry (1 + j) mod 2
+    for j in range(3):
+        assert torch.equal(held["left"][j], alone[(1 + j) % 2].held_out(3, start=1)["left"][j])
+    assert not torch.equal(want[0]["left"], want[1]["left"])  # the entries differ
+    assert mixed.generators[1]._pool is mixed.generators[0]._pool  # shared, not rebuilt
+    one = SyntheticBatches((64, 128), plan, cpu, scenes=[busy])
+    assert torch.equal(one(2)["left"], alone[1](2)["left"])  # a list of one = the mapping
 
 
 def test_resume_refuses_other_scene_settings(tmp_path):
@@ -246,6 +272,10 @@ def test_cli_train_scenes_flag(tmp_path, capsys):
         cli_main([*args, "--scenes", "thin_prob=0.5"])
     assert exit_info.value.code == 2
     assert "give a JSON object" in capsys.readouterr().err
+    mix = '[{"thin_prob": 0.5}, {"min_layers": 8}]'
+    assert cli_main([*args, "--out", str(tmp_path / "mix"), "--scenes", mix]) == 0
+    assert json.loads((tmp_path / "mix" / "config.json").read_text())["scenes"] == \
+        [{"thin_prob": 0.5}, {"min_layers": 8}]
 
 
 def test_cli_train_bad_config_file_exits_2(tmp_path, capsys):

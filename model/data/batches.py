@@ -50,33 +50,52 @@ def single_thread() -> Iterator[None]:
 
 class SyntheticBatches:
     """Procedural scenes from model.data.synthetic at the training crop; `scenes` overrides
-    other SyntheticConfig settings (layers, thin and holed shapes, photo-texture share...)."""
+    other SyntheticConfig settings (layers, thin and holed shapes, photo-texture share...),
+    or, as a list of such overrides, mixes scenes of each (`synthetic.scene_mixture`)."""
 
     def __init__(self, crop: tuple[int, int], plan: BatchPlan, device: torch.device,
                  texture_dir: str | None = None, max_disparity: float | None = None,
-                 scenes: dict | None = None) -> None:
-        from .synthetic import SyntheticConfig, SyntheticStereo
+                 scenes: dict | list[dict] | None = None) -> None:
+        from .synthetic import SyntheticConfig, SyntheticStereo, scene_mixture
 
-        config = SyntheticConfig(height=crop[0], width=crop[1], texture_dir=texture_dir,
-                                 max_disparity=max_disparity, **(scenes or {}))
-        self.generator = SyntheticStereo(config, device=device)
+        base = dict(height=crop[0], width=crop[1], texture_dir=texture_dir,
+                    max_disparity=max_disparity)
+        first, *rest = [SyntheticConfig(**base, **part) for part in scene_mixture(scenes)]
+        generator = SyntheticStereo(first, device=device)
+        self.generators = [generator, *(generator.variant(config) for config in rest)]
         self.plan = plan
 
     def _seed(self, sample_id: int) -> int:
         return (self.plan.seed * 7_919_993 + sample_id) % HELD_OUT_SEED
 
-    def _generate(self, seeds: list[int]) -> dict[str, Tensor]:
-        if self.generator.device.type != "cpu":
-            return self.generator.generate(seeds)
+    def _render(self, generator, seeds: list[int]) -> dict[str, Tensor]:
+        if generator.device.type != "cpu":
+            return generator.generate(seeds)
         with single_thread():
-            return self.generator.generate(seeds)
+            return generator.generate(seeds)
+
+    def _generate(self, ids: list[int], seeds: list[int]) -> dict[str, Tensor]:
+        """Scene j from seeds[j], by the mixture component ids[j] mod the components."""
+        n = len(self.generators)
+        groups = [[j for j, i in enumerate(ids) if i % n == c] for c in range(n)]
+        parts = [self._render(generator, [seeds[j] for j in group])
+                 for generator, group in zip(self.generators, groups, strict=True) if group]
+        if len(parts) == 1:
+            return parts[0]
+        order = torch.tensor([j for group in groups for j in group])
+        back = torch.empty_like(order)
+        back[order] = torch.arange(len(order))  # batch position -> row of the concatenation
+        return {key: torch.cat([p[key] for p in parts])[back.to(parts[0][key].device)]
+                for key in parts[0]}
 
     def __call__(self, step: int) -> dict[str, Tensor]:
-        return self._generate([self._seed(i) for i in self.plan.sample_ids(step)])
+        ids = self.plan.sample_ids(step)
+        return self._generate(ids, [self._seed(i) for i in ids])
 
     def held_out(self, count: int, start: int = 0) -> dict[str, Tensor]:
         """Scenes never used for training (seeds >= HELD_OUT_SEED)."""
-        return self._generate([HELD_OUT_SEED + start + i for i in range(count)])
+        ids = list(range(start, start + count))
+        return self._generate(ids, [HELD_OUT_SEED + i for i in ids])
 
 
 class DatasetBatches:

@@ -28,6 +28,7 @@ torch.Generator, so held-out scenes are simply seeds never used for training.
 from __future__ import annotations
 
 import colorsys
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
@@ -111,12 +112,24 @@ class SyntheticConfig:
 _RUN_FIELDS = ("height", "width", "texture_dir", "max_disparity")
 
 
-def check_scene_overrides(scenes: dict) -> None:
+def check_scene_overrides(scenes: dict | list[dict]) -> None:
     """ValueError saying what to fix unless `scenes` is a valid set of SyntheticConfig
-    overrides for a training run (any field but those the run sets itself)."""
+    overrides for a training run (any field but those the run sets itself), or a non-empty
+    list of them: a mixture, see `scene_mixture`."""
+    if isinstance(scenes, list):
+        if not scenes:
+            raise ValueError("scenes: an empty list mixes nothing; give one or more mappings "
+                             'of generator settings, e.g. [{}, {"min_layers": 10}]')
+        for i, part in enumerate(scenes):
+            if not isinstance(part, dict):
+                raise ValueError(f"scenes[{i}]: {_not_a_mapping(part)}")
+            try:
+                check_scene_overrides(part)
+            except ValueError as e:
+                raise ValueError(f"scenes[{i}]: {e}") from None
+        return
     if not isinstance(scenes, dict):
-        raise ValueError(f"scenes must be a mapping of generator settings, e.g. "
-                         f'{{"min_layers": 6}}, got {scenes!r}')
+        raise ValueError(_not_a_mapping(scenes))
     settable = sorted({f.name for f in fields(SyntheticConfig)} - set(_RUN_FIELDS))
     own = sorted(set(scenes) & set(_RUN_FIELDS))
     if own:
@@ -126,6 +139,21 @@ def check_scene_overrides(scenes: dict) -> None:
     if unknown:
         raise ValueError(f"scenes: unknown generator settings {unknown}; known: {settable}")
     SyntheticConfig(**scenes)  # the values: their kinds and ranges
+
+
+def _not_a_mapping(value: object) -> str:
+    return (f'scenes must be a mapping of generator settings, e.g. {{"min_layers": 6}}, '
+            f"or a list of them, got {value!r}")
+
+
+def scene_mixture(scenes: dict | list[dict] | None) -> list[dict]:
+    """The components of a run's scenes: a mapping is one component, a list several.
+    Training sample i (and held-out scene i) is drawn from component i mod len: the shares
+    are exact within every batch of a multiple of len, and a component listed twice counts
+    twice."""
+    if scenes is None:
+        return [{}]
+    return [dict(part) for part in scenes] if isinstance(scenes, list) else [dict(scenes)]
 
 
 class _Draw:
@@ -619,6 +647,18 @@ class SyntheticStereo:
         self._ys = torch.arange(H, **dev)[:, None]  # (H, 1) pixel rows
         self._xc = torch.arange(self.frame.canvas, **dev)[None]  # (1, canvas)
         self._r2 = ((self._xs / W - 0.5) ** 2 + (self._ys / H - 0.5) ** 2) * 2.0  # vignetting
+
+    def variant(self, config: SyntheticConfig) -> SyntheticStereo:
+        """A generator for `config` that shares this one's frame, noise and texture atlas
+        where `config` leaves what they depend on unchanged (a scene mixture's components
+        differ in layers, shapes and shares, not in size or textures)."""
+        shared = ("height", "width", "max_disparity", "texture_dir", "max_texture_images",
+                  "bank_seed")
+        if any(getattr(config, name) != getattr(self.config, name) for name in shared):
+            return SyntheticStereo(config, device=self.device)
+        twin = copy.copy(self)
+        twin.config = config
+        return twin
 
     def generate(self, seeds: Sequence[int]) -> dict[str, Tensor]:
         """Batch of scenes: left, right (B,3,H,W) float32 in [0,1]; disparity (B,H,W)

@@ -159,6 +159,8 @@ def test_unknown_job(job_app):
         ({"texture_dir": "/tmp"}, ["outside the data root"]),
         ({"scenes": {"min_layer": 6}}, ["unknown generator settings", "min_layers"]),
         ({"scenes": {"hole_prob": 2}}, ["hole_prob is a probability"]),
+        ({"scenes": [{}, {"hole_prob": 2}]}, ["scenes[1]", "hole_prob is a probability"]),
+        ({"scenes": []}, ["empty list"]),
         ({"preset": "huge"}, ["huge"]),
         ({"init": "job:doesnotexist"}, ["unknown model id"]),
         ({"precision": "fp64"}, ["precision"]),
@@ -180,6 +182,9 @@ def test_scene_settings_reach_the_trainer_config(job_app):
         job_id = _submit(client, scenes={"min_layers": 8, "photometric": False})
         config = client.app.state.jobs.job_dir(job_id) / "job_config.json"
         assert json.loads(config.read_text())["scenes"] == {"min_layers": 8, "photometric": False}
+        mixed = _submit(client, scenes=[{}, {"min_layers": 8}])
+        config = client.app.state.jobs.job_dir(mixed) / "job_config.json"
+        assert json.loads(config.read_text())["scenes"] == [{}, {"min_layers": 8}]
 
 
 def test_dataset_symlink_escaping_the_data_root(job_app, tmp_path):

@@ -63,6 +63,19 @@ def test_same_seed_same_scene_whatever_the_batch() -> None:
     assert not torch.equal(a["disparity"][0], a["disparity"][1])
 
 
+def test_a_variant_shares_what_its_config_leaves_unchanged() -> None:
+    stereo = SyntheticStereo(small())
+    busy = stereo.variant(small(min_layers=10, max_layers=10, thin_prob=0.6))
+    assert busy._pool is stereo._pool and busy._bank is stereo._bank  # shared, not rebuilt
+    assert busy.config.min_layers == 10 and stereo.config.min_layers == 4  # own settings
+    fresh = SyntheticStereo(small(min_layers=10, max_layers=10, thin_prob=0.6)).generate([7])
+    for key, value in busy.generate([7]).items():
+        assert torch.equal(value, fresh[key]), key  # the same scene as built from scratch
+    other = stereo.variant(small(bank_seed=1))  # another noise bank: its own buffers
+    assert other._bank is not stereo._bank
+    assert not torch.equal(other._bank, stereo._bank)
+
+
 def test_shapes_dtypes_and_ranges() -> None:
     config = small()
     out = SyntheticStereo(config).generate(SEEDS[:4])
