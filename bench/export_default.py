@@ -55,6 +55,7 @@ def summarise_log(run: Path) -> dict:
     records = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     vals = [r for r in records if "val" in r]
     cfg = json.loads((run / "config.json").read_text())
+    credits = folder_credits(cfg.get("texture_dir"))  # as the folder is at the export
     seconds = sum(cfg["batch_size"] * cfg.get("grad_accum", 1) / r["pairs_per_s"] for r in records)
     return {
         "steps": records[-1]["step"],
@@ -65,6 +66,7 @@ def summarise_log(run: Path) -> dict:
         "gate_share_last_500": float(np.mean([r["gate"] for r in records[-500:]])),
         "config": cfg,
         "texture_digest": folder_digest(cfg.get("texture_dir")),
+        **({} if credits is None else {"texture_credits": credits}),
     }
 
 
@@ -79,6 +81,7 @@ STAGE_KEYS = (
     "gate_share_last_500",
     "config",
     "texture_digest",
+    "texture_credits",
     "wall_clock",
     "gate_threshold_history",
     "blend",
@@ -138,22 +141,35 @@ def chain_stages(previous: dict, current: dict) -> dict:
     }
 
 
+def folder_credits(folder: str | None) -> list[str] | None:
+    """The attribution (CC BY) entries of a texture folder's LICENSES.txt as it is now (a
+    relative folder is looked up from here, then from the repository root); [] for no
+    folder, None where the folder has no LICENSES.txt."""
+    if not folder:
+        return []
+    listing = Path(folder) / "LICENSES.txt"
+    if not listing.is_file() and not listing.is_absolute():
+        listing = Path(__file__).resolve().parent.parent / listing
+    return credits_asked(listing) if listing.is_file() else None
+
+
 def licence_with_credits(stages: list[dict]) -> str:
-    """The weights' licence, with the credit that their training textures ask for: the
-    attribution (CC BY) entries of each stage's texture folder's LICENSES.txt, as the folder
-    is now (a relative folder is looked up from here, then from the repository root)."""
+    """The weights' licence, with the credit that their training textures ask for: each
+    stage's `texture_credits`, recorded at its export, or else its texture folder's
+    (`folder_credits`)."""
     credits: list[str] = []
-    for folder in dict.fromkeys(s.get("config", {}).get("texture_dir") for s in stages):
-        if not folder:
-            continue
-        listing = Path(folder) / "LICENSES.txt"
-        if not listing.is_file() and not listing.is_absolute():
-            listing = Path(__file__).resolve().parent.parent / listing
-        if not listing.is_file():
-            print(f"warning: texture folder {folder} has no LICENSES.txt here: the stored "
-                  "licence cannot credit its images; add their credit by hand")
-            continue
-        credits += [entry for entry in credits_asked(listing) if entry not in credits]
+    looked_up: dict[str, list[str] | None] = {}
+    for stage in stages:
+        asked = stage.get("texture_credits")
+        if asked is None:
+            folder = stage.get("config", {}).get("texture_dir")
+            if folder not in looked_up:
+                looked_up[folder] = folder_credits(folder)
+                if looked_up[folder] is None:
+                    print(f"warning: texture folder {folder} has no LICENSES.txt here: the "
+                          "stored licence cannot credit its images; add their credit by hand")
+            asked = looked_up[folder] or []
+        credits += [entry for entry in asked if entry not in credits]
     if not credits:
         return PROJECT_LICENCE
     return (f"{PROJECT_LICENCE}; its training textures include crops of images that ask "

@@ -173,3 +173,24 @@ def test_the_licence_carries_the_credit_that_texture_images_ask_for(tmp_path, ca
     recipe = {"config": {"texture_dir": "model/recipes/textures"}}  # as the recipes name it
     monkeypatch.chdir(tmp_path)  # found from the repository root, wherever this runs
     assert "china.jpg (scikit-learn): CC BY 2.0" in export.licence_with_credits([recipe])
+
+
+def test_credits_recorded_at_an_export_stand_for_a_folder_gone_since(tmp_path, capsys):
+    export = _export_module()
+    run, folder = tmp_path / "run", tmp_path / "textures"
+    run.mkdir()
+    folder.mkdir()
+    (folder / "LICENSES.txt").write_text(
+        "- china.jpg (scikit-learn): CC BY 2.0, photograph by someone\n- brick.png: CC0\n")
+    (run / "config.json").write_text(json.dumps({"batch_size": 2, "texture_dir": str(folder)}))
+    (run / "log.jsonl").write_text(json.dumps(
+        {"step": 1, "loss": 1.0, "gate": 0.0, "pairs_per_s": 2.0}) + "\n")
+    stage = export.summarise_log(run)
+    assert stage["texture_credits"] == ["china.jpg (scikit-learn): CC BY 2.0, photograph by "
+                                        "someone"]  # the CC0 image asks for none
+    (folder / "LICENSES.txt").unlink()  # the folder changed after the export
+    assert "photograph by someone" in export.licence_with_credits([stage])
+    untextured = {"config": {"texture_dir": str(folder)}, "texture_credits": []}
+    assert export.licence_with_credits([untextured]) == export.PROJECT_LICENCE
+    assert "cannot credit" not in capsys.readouterr().out  # recorded: nothing to warn about
+    assert "texture_credits" not in export.summarise_log(run)  # no listing: none recorded
