@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -18,6 +19,9 @@ from torch import Tensor
 
 from .augment import AugmentConfig, Augmentor, to_tensors
 from .datasets import open_dataset
+
+if TYPE_CHECKING:
+    from .synthetic import SyntheticStereo
 
 # Validation scenes use seeds from here on; training seeds stay far below it.
 HELD_OUT_SEED = 1_000_000_000
@@ -68,7 +72,7 @@ class SyntheticBatches:
     def _seed(self, sample_id: int) -> int:
         return (self.plan.seed * 7_919_993 + sample_id) % HELD_OUT_SEED
 
-    def _render(self, generator, seeds: list[int]) -> dict[str, Tensor]:
+    def _render(self, generator: SyntheticStereo, seeds: list[int]) -> dict[str, Tensor]:
         if generator.device.type != "cpu":
             return generator.generate(seeds)
         with single_thread():
