@@ -81,6 +81,22 @@ def pooled_row(acc: MetricAccumulator) -> str:
     return f"{m['epe']:7.3f}" + "".join(f"{m[f'bad{t:g}']:8.2f}" for t in acc.thresholds)
 
 
+def pooled(pairs: list[EvalPair], preds: list[tuple[np.ndarray, np.ndarray]],
+           refine: RefineConfig | None, use_sgbm: bool = False) -> MetricAccumulator:
+    """The pairs' metrics, pooled: of the network's predictions `preds`, refined with
+    `refine` where it is given, or of SGBM instead where `use_sgbm`."""
+    pool = MetricAccumulator(THRESHOLDS)
+    for pair, (pred, uncertainty) in zip(pairs, preds, strict=True):
+        if use_sgbm:
+            pred = sgbm(pair.left, pair.right,
+                        float(pair.disparity[np.isfinite(pair.disparity)].max()))
+        elif refine is not None:  # as Predictor.predict(refine=True) does
+            pred = refine_disparity(pair.left, pair.right, pred, refine,
+                                    uncertainty=uncertainty)[0]
+        pool.add(pred, pair.disparity)
+    return pool
+
+
 def sets_digest(sets: dict[str, list[EvalPair]]) -> str:
     """Content hash of the pairs' views: a cache holds the predictions of these pairs only."""
     digest = hashlib.sha256()
@@ -175,15 +191,7 @@ def main() -> None:
         if not args.no_sgbm:
             rows.append(("sgbm", None))
         for label, cfg in rows:
-            pool = MetricAccumulator(THRESHOLDS)
-            for pair, (pred, uncertainty) in zip(pairs, preds[name], strict=True):
-                if label == "sgbm":
-                    pred = sgbm(pair.left, pair.right,
-                                float(pair.disparity[np.isfinite(pair.disparity)].max()))
-                elif cfg is not None:  # as Predictor.predict(refine=True) does
-                    pred = refine_disparity(pair.left, pair.right, pred, cfg,
-                                            uncertainty=uncertainty)[0]
-                pool.add(pred, pair.disparity)
+            pool = pooled(pairs, preds[name], cfg, use_sgbm=label == "sgbm")
             print(f"  {label:40.40}{pooled_row(pool)}", flush=True)
 
 

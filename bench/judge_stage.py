@@ -1,0 +1,168 @@
+"""Judge a trained stage against the shipped default, by the model card's rule.
+
+A stage continues the shipped default (`--init model/weights/default.safetensors`) and can
+ship alone or averaged with it (`bench/export_default.py RUN --continues
+model/weights/default.json --blend W`). This script judges each candidate as the file that
+would ship: for each --blend W, (1 - W) * the default + W * the run, stored in fp16 as the
+export stores it; with --alone, the run's own weights too. Each runs on the tuning sets of
+`bench/tune_refine.py` (never the benchmark's) for every --texture-dir, and is compared with
+the shipped default figure by figure, as printed (EPE to 0.001 px, shares to 0.01 points):
+
+    a candidate passes when no set's network EPE, refined EPE (the shipped refinement
+    settings) or network bad@8 is higher than the default's.
+
+A gain elsewhere does not buy a loss anywhere, and the decision is made here, before the
+benchmark (`bench/default_model.py`) runs on anything. The synthetic set does not depend on
+the texture folder, so it runs with the first folder only.
+
+    python bench/judge_stage.py runs/NEW [--blend 0.1 0.2 0.3] [--alone]
+                                [--texture-dir DIR [DIR ...]] [--sets NAME ...]
+                                [--cache-dir DIR]
+
+Prints, for each folder, a markdown table in the model card's form (each cell: network EPE
+/ bad@2 / bad@8, refined EPE / refined bad@2), then each candidate's verdict.
+--cache-dir keeps every candidate's predictions (`tune_refine.py --cache`), so that a rerun
+with other weights only runs the new ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from export_default import blend_weights  # noqa: E402
+from tune_refine import TEXTURES, pooled, predictions, tuning_sets  # noqa: E402
+
+from model import load_model  # noqa: E402
+from model.checkpoint import (  # noqa: E402
+    DEFAULT_CHECKPOINT,
+    PROJECT_LICENCE,
+    file_sha256,
+    save_checkpoint,
+)
+from model.data.textures import folder_digest  # noqa: E402
+from model.refine import RefineConfig  # noqa: E402
+
+SET_LABELS = {"synthetic": "synthetic", "cluttered": "cluttered", "sharp": "sharp",
+              "textures": "texture crops"}
+# (figure, how the verdict names it): the figures that may not rise
+RULE = (("epe", "network EPE"), ("refined_epe", "refined EPE"), ("bad8", "network bad@8"))
+
+Figures = dict[str, dict[str, float]]  # set name -> figure -> value, rounded as printed
+
+
+def blend_file(run_weights: Path, default: Path, weight: float, out: Path) -> Path:
+    """The fp16 file that `export_default.py --blend weight` would ship, written to `out`."""
+    model = load_model(run_weights)
+    blend_weights(model, load_model(default), weight)
+    return save_checkpoint(model, out, provenance=f"judge_stage: blend {weight:g}",
+                           licence=PROJECT_LICENCE, dtype=torch.float16)
+
+
+def figures(sets: dict, checkpoint: Path, cache: Path | None) -> Figures:
+    """Pooled network and refined figures of `checkpoint` on every set, rounded as printed."""
+    preds = predictions(sets, str(checkpoint), "fp32", cache)
+    out = {}
+    for name, pairs in sets.items():
+        net = pooled(pairs, preds[name], None).aggregate("pixel")
+        ref = pooled(pairs, preds[name], RefineConfig()).aggregate("pixel")
+        out[name] = {"epe": round(net["epe"], 3), "bad2": round(net["bad2"], 2),
+                     "bad8": round(net["bad8"], 2), "refined_epe": round(ref["epe"], 3),
+                     "refined_bad2": round(ref["bad2"], 2)}
+    return out
+
+
+def violations(default: Figures, candidate: Figures) -> list[str]:
+    """Each figure of the rule that `candidate` raises above `default`, as 'set: what a -> b'."""
+    found = []
+    for name, base in default.items():
+        for key, what in RULE:
+            if candidate[name][key] > base[key]:
+                found.append(f"{name}: {what} {base[key]:g} -> {candidate[name][key]:g}")
+    return found
+
+
+def table(columns: dict[str, Figures]) -> str:
+    """The model card's table: a row per set, a column per candidate."""
+    names = next(iter(columns.values())).keys()
+    lines = ["| set | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+    for name in names:
+        cells = [f"{f[name]['epe']:.3f} / {f[name]['bad2']:.2f} / {f[name]['bad8']:.2f}, "
+                 f"{f[name]['refined_epe']:.3f} / {f[name]['refined_bad2']:.2f}"
+                 for f in columns.values()]
+        lines.append(f"| {SET_LABELS.get(name, name)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="the stage's run folder (unitt train --out)")
+    parser.add_argument("--blend", type=float, nargs="*", default=[0.1, 0.2, 0.3],
+                        help="the run's shares to judge (default: 0.1 0.2 0.3)")
+    parser.add_argument("--alone", action="store_true", help="judge the run's weights too")
+    parser.add_argument("--texture-dir", type=Path, nargs="+", default=[TEXTURES],
+                        help="texture folders of the cluttered, sharp and texture sets")
+    parser.add_argument("--sets", nargs="*", default=None, help="default: all four")
+    parser.add_argument("--cache-dir", type=Path, default=None)
+    args = parser.parse_args()
+    bad = [w for w in args.blend if not 0.0 < w <= 1.0]
+    if bad:
+        parser.error(f"--blend weights must be in (0, 1] (the run's share), got {bad}")
+    if not args.blend and not args.alone:
+        parser.error("nothing to judge: give --blend weights or --alone")
+    run_weights = next((args.run / f for f in ("model.safetensors", "checkpoint.pt")
+                        if (args.run / f).is_file()), None)
+    if run_weights is None:
+        parser.error(f"{args.run} holds no model.safetensors or checkpoint.pt: give the "
+                     "folder that `unitt train --out` wrote")
+    if args.cache_dir is not None:
+        args.cache_dir.mkdir(parents=True, exist_ok=True)
+
+    folder_sets = []
+    for i, folder in enumerate(args.texture_dir):
+        try:
+            sets = tuning_sets(folder)
+        except ValueError as err:
+            parser.error(f"--texture-dir: {err}")
+        wanted = set(args.sets or sets)
+        if wanted - set(sets):
+            parser.error(f"--sets: unknown {sorted(wanted - set(sets))}; choose from "
+                         f"{sorted(sets)}")
+        if i:
+            wanted.discard("synthetic")  # the same pairs whatever the folder
+        folder_sets.append((folder, {k: v for k, v in sets.items() if k in wanted}))
+
+    with tempfile.TemporaryDirectory() as tmp:
+        candidates = {f"blend {w:g} (fp16)": blend_file(run_weights, DEFAULT_CHECKPOINT, w,
+                                                        Path(tmp) / f"blend{i}.safetensors")
+                      for i, w in enumerate(args.blend)}
+        if args.alone:
+            candidates = {"stage alone": run_weights, **candidates}
+        checkpoints = {"shipped default (fp16)": DEFAULT_CHECKPOINT, **candidates}
+        verdicts: dict[str, list[str]] = {label: [] for label in candidates}
+        for folder, sets in folder_sets:
+            if not sets:
+                continue
+            columns = {}
+            for label, path in checkpoints.items():
+                cache = None if args.cache_dir is None else args.cache_dir / (
+                    f"{file_sha256(path)[:16]}-{folder_digest(str(folder))[:12]}.npz")
+                columns[label] = figures(sets, path, cache)
+            default = columns["shipped default (fp16)"]
+            for label in candidates:
+                verdicts[label] += [f"[{folder}] {v}" for v in violations(default,
+                                                                          columns[label])]
+            print(f"\ntextures {folder}:\n{table(columns)}", flush=True)
+    print()
+    for label, found in verdicts.items():
+        print(f"{label}: " + ("passes" if not found else "fails: " + "; ".join(found)))
+
+
+if __name__ == "__main__":
+    main()

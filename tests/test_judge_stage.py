@@ -1,0 +1,75 @@
+"""bench/judge_stage.py: the model card's rule, and blends judged as the files that would ship."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import torch
+
+from model import load_model
+from model.checkpoint import PROJECT_LICENCE, save_checkpoint
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _judge_module():
+    spec = importlib.util.spec_from_file_location("judge_stage", REPO / "bench" / "judge_stage.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("judge_stage", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _figures(epe=1.0, refined_epe=0.8, bad8=3.0, bad2=6.0, refined_bad2=5.0):
+    return {"epe": epe, "bad2": bad2, "bad8": bad8, "refined_epe": refined_epe,
+            "refined_bad2": refined_bad2}
+
+
+def test_a_rise_anywhere_fails_however_much_is_gained_elsewhere() -> None:
+    judge = _judge_module()
+    default = {"synthetic": _figures(2.0, 1.5), "sharp": _figures(1.0, 0.689)}
+    better = {"synthetic": _figures(1.9, 1.4, bad8=2.5), "sharp": _figures(0.99, 0.689)}
+    assert judge.violations(default, better) == []  # level counts as kept
+    one_rise = {"synthetic": _figures(1.9, 1.4), "sharp": _figures(0.99, 0.690)}
+    assert judge.violations(default, one_rise) == ["sharp: refined EPE 0.689 -> 0.69"]
+    bad8 = {"synthetic": _figures(1.9, 1.4, bad8=3.01), "sharp": _figures(1.0, 0.689)}
+    assert judge.violations(default, bad8) == ["synthetic: network bad@8 3 -> 3.01"]
+    # bad@2 is reported, not ruled on
+    bad2 = {"synthetic": _figures(2.0, 1.5, bad2=7.0, refined_bad2=6.0),
+            "sharp": _figures(1.0, 0.689)}
+    assert judge.violations(default, bad2) == []
+
+
+def test_the_table_has_a_row_per_set_and_the_cards_cells() -> None:
+    judge = _judge_module()
+    columns = {"shipped": {"synthetic": _figures(2.0104, 1.571)},
+               "blend 0.2 (fp16)": {"synthetic": _figures(1.977, 1.547)}}
+    lines = judge.table(columns).splitlines()
+    assert lines[0] == "| set | shipped | blend 0.2 (fp16) |"
+    assert lines[2] == ("| synthetic | 2.010 / 6.00 / 3.00, 1.571 / 5.00 | "
+                        "1.977 / 6.00 / 3.00, 1.547 / 5.00 |")
+
+
+def test_a_blend_is_judged_as_the_fp16_file_the_export_would_ship(tmp_path) -> None:
+    judge = _judge_module()
+    torch.manual_seed(0)
+    run, default = load_model("random:tiny"), load_model("random:tiny")
+    run_path = save_checkpoint(run, tmp_path / "run.safetensors", provenance="test",
+                               licence=PROJECT_LICENCE)
+    default_path = save_checkpoint(default, tmp_path / "default.safetensors",
+                                   provenance="test", licence=PROJECT_LICENCE,
+                                   dtype=torch.float16)
+    out = judge.blend_file(run_path, default_path, 0.3, tmp_path / "blend.safetensors")
+    blended = load_model(out).state_dict()
+    ours, theirs = run.state_dict(), load_model(default_path).state_dict()
+    from safetensors import safe_open
+
+    with safe_open(str(out), "pt") as f:
+        stored = {k: f.get_tensor(k).dtype for k in f.keys()}  # noqa: SIM118
+    floats = [k for k, v in ours.items() if v.is_floating_point()]
+    assert floats and all(stored[k] == torch.float16 for k in floats)
+    for k in floats:
+        expected = (0.7 * theirs[k].float() + 0.3 * ours[k].float()).half().float()
+        torch.testing.assert_close(blended[k].float(), expected, rtol=0, atol=1e-3)
