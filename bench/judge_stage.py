@@ -116,10 +116,12 @@ def main() -> None:
         parser.error(f"--blend weights must be in (0, 1] (the run's share), got {bad}")
     if not args.blend and not args.alone:
         parser.error("nothing to judge: give --blend weights or --alone")
-    run_weights = next((args.run / f for f in ("model.safetensors", "checkpoint.pt")
+    # the checkpoint first, as the export reads it; a finished run's model.safetensors is
+    # the same weights
+    run_weights = next((args.run / f for f in ("checkpoint.pt", "model.safetensors")
                         if (args.run / f).is_file()), None)
     if run_weights is None:
-        parser.error(f"{args.run} holds no model.safetensors or checkpoint.pt: give the "
+        parser.error(f"{args.run} holds no checkpoint.pt or model.safetensors: give the "
                      "folder that `unitt train --out` wrote")
     if args.cache_dir is not None:
         args.cache_dir.mkdir(parents=True, exist_ok=True)

@@ -6,6 +6,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from model import load_model
@@ -73,3 +74,23 @@ def test_a_blend_is_judged_as_the_fp16_file_the_export_would_ship(tmp_path) -> N
     for k in floats:
         expected = (0.7 * theirs[k].float() + 0.3 * ours[k].float()).half().float()
         torch.testing.assert_close(blended[k].float(), expected, rtol=0, atol=1e-3)
+
+
+def test_bad_arguments_are_refused_before_any_work(tmp_path, monkeypatch, capsys) -> None:
+    judge = _judge_module()
+    cases = [
+        ([str(tmp_path), "--blend", "0.2", "1.5"], "must be in (0, 1]"),
+        ([str(tmp_path), "--blend"], "nothing to judge"),
+        ([str(tmp_path)], "holds no checkpoint.pt or model.safetensors"),
+        ([str(tmp_path / "missing"), "--alone"], "holds no checkpoint.pt"),
+        ([str(tmp_path / "run"), "--texture-dir", str(tmp_path / "none")],
+         "is not a folder of .jpg textures"),
+    ]
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")  # found, never loaded
+    for argv, message in cases:
+        monkeypatch.setattr(sys, "argv", ["judge_stage.py", *argv])
+        with pytest.raises(SystemExit) as exit_info:
+            judge.main()
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err
