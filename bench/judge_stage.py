@@ -37,7 +37,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from export_default import blend_weights  # noqa: E402
-from tune_refine import TEXTURES, pooled, predictions, tuning_sets  # noqa: E402
+from tune_refine import TEXTURES, pooled, predictions, sets_digest, tuning_sets  # noqa: E402
 
 from model import load_model  # noqa: E402
 from model.checkpoint import (  # noqa: E402
@@ -46,7 +46,6 @@ from model.checkpoint import (  # noqa: E402
     file_sha256,
     save_checkpoint,
 )
-from model.data.textures import folder_digest  # noqa: E402
 from model.refine import RefineConfig  # noqa: E402
 
 SET_LABELS = {"synthetic": "synthetic", "cluttered": "cluttered", "sharp": "sharp",
@@ -151,10 +150,10 @@ def main() -> None:
         for folder, sets in folder_sets:
             if not sets:
                 continue
-            columns = {}
+            columns, pairs_key = {}, sets_digest(sets)[:16]
             for label, path in checkpoints.items():
                 cache = None if args.cache_dir is None else args.cache_dir / (
-                    f"{file_sha256(path)[:16]}-{folder_digest(str(folder))[:12]}.npz")
+                    f"{file_sha256(path)[:16]}-{pairs_key}.npz")
                 columns[label] = figures(sets, path, cache)
             default = columns["shipped default (fp16)"]
             for label in candidates:
