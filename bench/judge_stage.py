@@ -122,6 +122,13 @@ def main() -> None:
     if run_weights is None:
         parser.error(f"{args.run} holds no checkpoint.pt or model.safetensors: give the "
                      "folder that `unitt train --out` wrote")
+    try:
+        run_model = load_model(run_weights)
+    except Exception as err:  # noqa: BLE001 - whatever the loader says is the message
+        parser.error(f"{run_weights} does not load as a model: {err}")
+    if run_model.config != load_model(DEFAULT_CHECKPOINT).config:
+        parser.error(f"{run_weights} is a {run_model.config.name!r} model, not the shipped "
+                     "default's preset: a stage to judge continues the default (--init)")
     if args.cache_dir is not None:
         args.cache_dir.mkdir(parents=True, exist_ok=True)
 

@@ -78,16 +78,21 @@ def test_a_blend_is_judged_as_the_fp16_file_the_export_would_ship(tmp_path) -> N
 
 def test_bad_arguments_are_refused_before_any_work(tmp_path, monkeypatch, capsys) -> None:
     judge = _judge_module()
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "checkpoint.pt").write_bytes(b"")
+    for preset in ("tiny", "small"):
+        save_checkpoint(load_model(f"random:{preset}"), tmp_path / preset / "model.safetensors",
+                        provenance="test", licence=PROJECT_LICENCE)
     cases = [
         ([str(tmp_path), "--blend", "0.2", "1.5"], "must be in (0, 1]"),
         ([str(tmp_path), "--blend"], "nothing to judge"),
         ([str(tmp_path)], "holds no checkpoint.pt or model.safetensors"),
         ([str(tmp_path / "missing"), "--alone"], "holds no checkpoint.pt"),
-        ([str(tmp_path / "run"), "--texture-dir", str(tmp_path / "none")],
+        ([str(tmp_path / "broken")], "checkpoint.pt does not load as a model"),
+        ([str(tmp_path / "small")], "is a 'small' model, not the shipped default's preset"),
+        ([str(tmp_path / "tiny"), "--texture-dir", str(tmp_path / "none")],
          "is not a folder of .jpg textures"),
     ]
-    (tmp_path / "run").mkdir()
-    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")  # found, never loaded
     for argv, message in cases:
         monkeypatch.setattr(sys, "argv", ["judge_stage.py", *argv])
         with pytest.raises(SystemExit) as exit_info:
