@@ -28,25 +28,17 @@ with other weights only runs the new ones.
 from __future__ import annotations
 
 import argparse
-import sys
+import copy
 import tempfile
 from pathlib import Path
 
 import torch
+from export_default import blend_weights  # bench/ is on sys.path when run as a script
+from tune_refine import TEXTURES, pooled, predictions, sets_digest, tuning_sets
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from export_default import blend_weights  # noqa: E402
-from tune_refine import TEXTURES, pooled, predictions, sets_digest, tuning_sets  # noqa: E402
-
-from model import load_model  # noqa: E402
-from model.checkpoint import (  # noqa: E402
-    DEFAULT_CHECKPOINT,
-    PROJECT_LICENCE,
-    file_sha256,
-    save_checkpoint,
-)
-from model.refine import RefineConfig  # noqa: E402
+from model import UniTT, load_model
+from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
+from model.refine import RefineConfig
 
 SET_LABELS = {"synthetic": "synthetic", "cluttered": "cluttered", "sharp": "sharp",
               "textures": "texture crops"}
@@ -56,10 +48,11 @@ RULE = (("epe", "network EPE"), ("refined_epe", "refined EPE"), ("bad8", "networ
 Figures = dict[str, dict[str, float]]  # set name -> figure -> value, rounded as printed
 
 
-def blend_file(run_weights: Path, default: Path, weight: float, out: Path) -> Path:
-    """The fp16 file that `export_default.py --blend weight` would ship, written to `out`."""
-    model = load_model(run_weights)
-    blend_weights(model, load_model(default), weight)
+def blend_file(run: UniTT, default: UniTT, weight: float, out: Path) -> Path:
+    """The fp16 file that `export_default.py --blend weight` would ship, written to `out`
+    (`run` itself is left as it is)."""
+    model = copy.deepcopy(run)
+    blend_weights(model, default, weight)
     return save_checkpoint(model, out, provenance=f"judge_stage: blend {weight:g}",
                            licence=PROJECT_LICENCE, dtype=torch.float16)
 
@@ -126,7 +119,8 @@ def main() -> None:
         run_model = load_model(run_weights)
     except Exception as err:  # noqa: BLE001 - whatever the loader says is the message
         parser.error(f"{run_weights} does not load as a model: {err}")
-    if run_model.config != load_model(DEFAULT_CHECKPOINT).config:
+    default_model = load_model(DEFAULT_CHECKPOINT)
+    if run_model.config != default_model.config:
         parser.error(f"{run_weights} is a {run_model.config.name!r} model, not the shipped "
                      "default's preset: a stage to judge continues the default (--init)")
     if args.cache_dir is not None:
@@ -147,7 +141,7 @@ def main() -> None:
         folder_sets.append((folder, {k: v for k, v in sets.items() if k in wanted}))
 
     with tempfile.TemporaryDirectory() as tmp:
-        candidates = {f"blend {w:g} (fp16)": blend_file(run_weights, DEFAULT_CHECKPOINT, w,
+        candidates = {f"blend {w:g} (fp16)": blend_file(run_model, default_model, w,
                                                         Path(tmp) / f"blend{i}.safetensors")
                       for i, w in enumerate(args.blend)}
         if args.alone:

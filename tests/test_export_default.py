@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -11,17 +10,6 @@ import torch
 
 from model import load_model
 from model.data.textures import folder_digest
-
-REPO = Path(__file__).resolve().parent.parent
-
-
-def _export_module():
-    spec = importlib.util.spec_from_file_location(
-        "export_default", REPO / "bench" / "export_default.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _run(tmp_path: Path, steps: int, batch: int) -> Path:
@@ -36,8 +24,8 @@ def _run(tmp_path: Path, steps: int, batch: int) -> Path:
     return run
 
 
-def test_a_continued_run_sums_steps_pairs_and_time_over_its_stages(tmp_path):
-    export = _export_module()
+def test_a_continued_run_sums_steps_pairs_and_time_over_its_stages(tmp_path, bench):
+    export = bench("export_default")
     first = export.summarise_log(_run(tmp_path, 100, batch=8))
     first["wall_clock"] = "an hour"
     second = export.summarise_log(_run(tmp_path, 60, batch=4))
@@ -52,15 +40,15 @@ def test_a_continued_run_sums_steps_pairs_and_time_over_its_stages(tmp_path):
     assert [s["steps"] for s in third["stages"]] == [100, 60, 60] and third["steps"] == 220
 
 
-def test_the_log_summary_keeps_every_50th_step_and_every_validation(tmp_path):
-    export = _export_module()
+def test_the_log_summary_keeps_every_50th_step_and_every_validation(tmp_path, bench):
+    export = bench("export_default")
     lines = [json.loads(x) for x in export.log_summary_lines(_run(tmp_path, 120, 8), stage=2)]
     assert [r["step"] for r in lines] == [50, 100, 120]
     assert all(r["stage"] == 2 for r in lines) and "val" in lines[-1]
 
 
-def test_unique_pairs_count_a_repeated_pair_stream_once(tmp_path):
-    export = _export_module()
+def test_unique_pairs_count_a_repeated_pair_stream_once(tmp_path, bench):
+    export = bench("export_default")
     a, b = tmp_path / "a", tmp_path / "b"
     for folder in (a, b):  # the same images under two paths
         folder.mkdir()
@@ -89,8 +77,8 @@ def test_unique_pairs_count_a_repeated_pair_stream_once(tmp_path):
     assert export.unique_pairs([busy, listed]) == 100  # a list of one: the mapping's stream
 
 
-def test_a_recorded_texture_digest_outlives_its_folder(tmp_path):
-    export = _export_module()
+def test_a_recorded_texture_digest_outlives_its_folder(tmp_path, bench):
+    export = bench("export_default")
     folder = tmp_path / "textures"
     folder.mkdir()
     (folder / "brick.jpg").write_bytes(b"pixels")
@@ -105,8 +93,8 @@ def test_a_recorded_texture_digest_outlives_its_folder(tmp_path):
     assert export.unique_pairs([first, unrecorded]) == 160  # only the path is left to compare
 
 
-def test_blend_averages_floating_tensors_and_rejects_bad_weights():
-    export = _export_module()
+def test_blend_averages_floating_tensors_and_rejects_bad_weights(bench):
+    export = bench("export_default")
     torch.manual_seed(0)
     mine, other = load_model("random:tiny"), load_model("random:tiny")
     before = {k: v.clone() for k, v in mine.state_dict().items()}
@@ -124,8 +112,8 @@ def test_blend_averages_floating_tensors_and_rejects_bad_weights():
         export.blend_weights(mine, load_model("random:small"), 0.5)
 
 
-def test_continued_default_is_the_files_beside_its_summary_and_must_match_its_hash(tmp_path):
-    export = _export_module()
+def test_continued_default_is_the_files_beside_its_summary_and_must_match_its_hash(tmp_path, bench):
+    export = bench("export_default")
     summary = tmp_path / "mine.json"
     weights, log = tmp_path / "mine.safetensors", tmp_path / "mine_log_summary.jsonl"
     with pytest.raises(ValueError, match="no such file"):
@@ -150,8 +138,8 @@ def test_continued_default_is_the_files_beside_its_summary_and_must_match_its_ha
 
 
 def test_the_licence_carries_the_credit_that_texture_images_ask_for(tmp_path, capsys,
-                                                                    monkeypatch):
-    export = _export_module()
+                                                                    monkeypatch, bench):
+    export = bench("export_default")
     folder = tmp_path / "textures"
     folder.mkdir()
     (folder / "LICENSES.txt").write_text(
@@ -175,8 +163,8 @@ def test_the_licence_carries_the_credit_that_texture_images_ask_for(tmp_path, ca
     assert "china.jpg (scikit-learn): CC BY 2.0" in export.licence_with_credits([recipe])
 
 
-def test_credits_recorded_at_an_export_stand_for_a_folder_gone_since(tmp_path, capsys):
-    export = _export_module()
+def test_credits_recorded_at_an_export_stand_for_a_folder_gone_since(tmp_path, capsys, bench):
+    export = bench("export_default")
     run, folder = tmp_path / "run", tmp_path / "textures"
     run.mkdir()
     folder.mkdir()

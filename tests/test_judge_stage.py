@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -12,24 +10,14 @@ import torch
 from model import load_model
 from model.checkpoint import PROJECT_LICENCE, save_checkpoint
 
-REPO = Path(__file__).resolve().parent.parent
-
-
-def _judge_module():
-    spec = importlib.util.spec_from_file_location("judge_stage", REPO / "bench" / "judge_stage.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("judge_stage", module)
-    spec.loader.exec_module(module)
-    return module
-
 
 def _figures(epe=1.0, refined_epe=0.8, bad8=3.0, bad2=6.0, refined_bad2=5.0):
     return {"epe": epe, "bad2": bad2, "bad8": bad8, "refined_epe": refined_epe,
             "refined_bad2": refined_bad2}
 
 
-def test_a_rise_anywhere_fails_however_much_is_gained_elsewhere() -> None:
-    judge = _judge_module()
+def test_a_rise_anywhere_fails_however_much_is_gained_elsewhere(bench) -> None:
+    judge = bench("judge_stage")
     default = {"synthetic": _figures(2.0, 1.5), "sharp": _figures(1.0, 0.689)}
     better = {"synthetic": _figures(1.9, 1.4, bad8=2.5), "sharp": _figures(0.99, 0.689)}
     assert judge.violations(default, better) == []  # level counts as kept
@@ -43,8 +31,8 @@ def test_a_rise_anywhere_fails_however_much_is_gained_elsewhere() -> None:
     assert judge.violations(default, bad2) == []
 
 
-def test_the_table_has_a_row_per_set_and_the_cards_cells() -> None:
-    judge = _judge_module()
+def test_the_table_has_a_row_per_set_and_the_cards_cells(bench) -> None:
+    judge = bench("judge_stage")
     columns = {"shipped": {"synthetic": _figures(2.0104, 1.571)},
                "blend 0.2 (fp16)": {"synthetic": _figures(1.977, 1.547)}}
     lines = judge.table(columns).splitlines()
@@ -53,8 +41,8 @@ def test_the_table_has_a_row_per_set_and_the_cards_cells() -> None:
                         "1.977 / 6.00 / 3.00, 1.547 / 5.00 |")
 
 
-def test_a_blend_is_judged_as_the_fp16_file_the_export_would_ship(tmp_path) -> None:
-    judge = _judge_module()
+def test_a_blend_is_judged_as_the_fp16_file_the_export_would_ship(tmp_path, bench) -> None:
+    judge = bench("judge_stage")
     torch.manual_seed(0)
     run, default = load_model("random:tiny"), load_model("random:tiny")
     run_path = save_checkpoint(run, tmp_path / "run.safetensors", provenance="test",
@@ -62,7 +50,8 @@ def test_a_blend_is_judged_as_the_fp16_file_the_export_would_ship(tmp_path) -> N
     default_path = save_checkpoint(default, tmp_path / "default.safetensors",
                                    provenance="test", licence=PROJECT_LICENCE,
                                    dtype=torch.float16)
-    out = judge.blend_file(run_path, default_path, 0.3, tmp_path / "blend.safetensors")
+    out = judge.blend_file(load_model(run_path), load_model(default_path), 0.3,
+                           tmp_path / "blend.safetensors")
     blended = load_model(out).state_dict()
     ours, theirs = run.state_dict(), load_model(default_path).state_dict()
     from safetensors import safe_open
@@ -76,8 +65,8 @@ def test_a_blend_is_judged_as_the_fp16_file_the_export_would_ship(tmp_path) -> N
         torch.testing.assert_close(blended[k].float(), expected, rtol=0, atol=1e-3)
 
 
-def test_bad_arguments_are_refused_before_any_work(tmp_path, monkeypatch, capsys) -> None:
-    judge = _judge_module()
+def test_bad_arguments_are_refused_before_any_work(tmp_path, monkeypatch, capsys, bench) -> None:
+    judge = bench("judge_stage")
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "checkpoint.pt").write_bytes(b"")
     for preset in ("tiny", "small"):

@@ -2,26 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
 
-
-def _tune_module():
-    spec = importlib.util.spec_from_file_location("tune_refine", REPO / "bench" / "tune_refine.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("tune_refine", module)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_rows_pool_pixels_and_include_the_band_share() -> None:
-    tune = _tune_module()
+def test_rows_pool_pixels_and_include_the_band_share(bench) -> None:
+    tune = bench("tune_refine")
     acc = tune.MetricAccumulator(tune.THRESHOLDS)
     gt = np.array([[1.0, 2.0, np.inf, 0.0]], dtype=np.float32)  # inf and 0: not counted
     acc.add(np.array([[1.5, 12.0, 5.0, 9.0]], dtype=np.float32), gt)  # errors 0.5, 10
@@ -30,8 +18,8 @@ def test_rows_pool_pixels_and_include_the_band_share() -> None:
     assert tune.pooled_row(acc).split() == ["4.500", "66.67", "66.67", "33.33"]
 
 
-def test_sharp_scenes_are_the_cluttered_ones_without_camera_effects() -> None:
-    tune = _tune_module()
+def test_sharp_scenes_are_the_cluttered_ones_without_camera_effects(bench) -> None:
+    tune = bench("tune_refine")
     (cluttered,), (sharp,) = tune.cluttered_pairs(1, sharp=False), tune.cluttered_pairs(1, True)
     assert cluttered.left.shape == (480, 736, 3)
     np.testing.assert_array_equal(cluttered.disparity, sharp.disparity)  # same geometry
@@ -40,18 +28,18 @@ def test_sharp_scenes_are_the_cluttered_ones_without_camera_effects() -> None:
     assert finite.size and finite.max() <= 64.0
 
 
-def test_texture_pairs_warp_the_training_textures_only() -> None:
+def test_texture_pairs_warp_the_training_textures_only(bench) -> None:
     from model.data.textures import TEXTURE_SOURCES
 
-    pairs = _tune_module().texture_pairs()
+    pairs = bench("tune_refine").texture_pairs()
     names = {p.name.split(":")[1].rsplit("-", 1)[0] for p in pairs}
     assert names == {Path(source).stem for source in TEXTURE_SOURCES}
     assert len(pairs) == 4 * len(TEXTURE_SOURCES)  # the folder's 4 crops of each
     assert all(p.left.shape == (256, 384, 3) for p in pairs)
 
 
-def test_cache_serves_its_own_pairs_only(tmp_path) -> None:
-    tune = _tune_module()
+def test_cache_serves_its_own_pairs_only(tmp_path, bench) -> None:
+    tune = bench("tune_refine")
     pairs = tune.synthetic_pairs(2, 64, 128, start=20_000)
     cache = tmp_path / "preds.npz"
     made = tune.predictions({"synthetic": pairs[:1]}, None, "fp32", cache)
@@ -66,8 +54,8 @@ def test_cache_serves_its_own_pairs_only(tmp_path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["preds.npz"]  # no partial file
 
 
-def test_texture_dir_picks_the_folder_of_the_texture_sets(tmp_path) -> None:
-    tune = _tune_module()
+def test_texture_dir_picks_the_folder_of_the_texture_sets(tmp_path, bench) -> None:
+    tune = bench("tune_refine")
     for name in ("brick-0.jpg", "text-1.jpg"):
         (tmp_path / name).write_bytes((tune.TEXTURES / name).read_bytes())
     pairs = tune.texture_pairs(tmp_path)
