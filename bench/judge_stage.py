@@ -19,8 +19,11 @@ the texture folder, so it runs with the first folder only.
                                 [--texture-dir DIR [DIR ...]] [--sets NAME ...]
                                 [--cache-dir DIR]
 
-Prints, for each folder, a markdown table in the model card's form (each cell: network EPE
-/ bad@2 / bad@8, refined EPE / refined bad@2), then each candidate's verdict.
+Prints each candidate's validation on the run's own held-out scenes (the trainer's figures,
+in fp32: the stage's log validates in its training precision, and only on the stage), then,
+for each folder, a markdown table in the model card's form (each cell: network EPE / bad@2 /
+bad@8, refined EPE / refined bad@2), then each candidate's verdict. The validation is
+reported, not ruled on: the scenes are the run's training kind, not the tuning sets.
 --cache-dir keeps every candidate's predictions (`tune_refine.py --cache`), so that a rerun
 with other weights only runs the new ones.
 """
@@ -29,6 +32,8 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
+import json
 import tempfile
 from pathlib import Path
 
@@ -38,7 +43,9 @@ from tune_refine import TEXTURES, pooled, predictions, sets_digest, tuning_sets
 
 from model import UniTT, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
+from model.data.batches import BatchPlan
 from model.refine import RefineConfig
+from model.train import TrainConfig, make_batches, validate
 
 SET_LABELS = {"synthetic": "synthetic", "cluttered": "cluttered", "sharp": "sharp",
               "textures": "texture crops"}
@@ -68,6 +75,25 @@ def figures(sets: dict, checkpoint: Path, cache: Path | None) -> Figures:
                      "bad8": round(net["bad8"], 2), "refined_epe": round(ref["epe"], 3),
                      "refined_bad2": round(ref["bad2"], 2)}
     return out
+
+
+def validation(run: Path, checkpoints: dict[str, Path]) -> dict[str, dict[str, float]] | str:
+    """Each checkpoint's EPE and bad@1/2/3 on the held-out scenes of the run's own
+    config.json (the trainer's `validate`, in fp32), or why there are none to run."""
+    try:
+        cfg = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
+    except (OSError, ValueError, TypeError) as err:
+        return f"{run / 'config.json'} does not give a training config ({err})"
+    if cfg.dataset != "synthetic":
+        return f"the run trained on {cfg.dataset!r}, which has no held-out synthetic scenes"
+    cfg = dataclasses.replace(cfg, precision="fp32")
+    device = torch.device("cpu")
+    try:
+        batches = make_batches(cfg, BatchPlan(cfg.batch_size, cfg.seed), device)
+    except (OSError, ValueError) as err:
+        return f"the run's scenes cannot be drawn here ({err})"
+    return {label: validate(load_model(path).eval(), batches, cfg, device)
+            for label, path in checkpoints.items()}
 
 
 def violations(default: Figures, candidate: Figures) -> list[str]:
@@ -148,6 +174,13 @@ def main() -> None:
             candidates = {"stage alone": run_weights, **candidates}
         checkpoints = {"shipped default (fp16)": DEFAULT_CHECKPOINT, **candidates}
         verdicts: dict[str, list[str]] = {label: [] for label in candidates}
+        held_out = validation(args.run, checkpoints)
+        if isinstance(held_out, str):
+            print(f"validation skipped: {held_out}", flush=True)
+        else:
+            print("validation on the run's held-out scenes (fp32, EPE / bad@2):", flush=True)
+            for label, m in held_out.items():
+                print(f"  {label}: {m['epe']:.2f} / {m['bad2']:.2f}", flush=True)
         for folder, sets in folder_sets:
             if not sets:
                 continue

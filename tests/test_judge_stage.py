@@ -88,3 +88,25 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, monkeypatch, capsys
             judge.main()
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_validation_gives_the_trainers_figures_on_the_runs_own_scenes(tmp_path, bench) -> None:
+    judge = bench("judge_stage")
+    import json
+
+    from model.train import TrainConfig, train
+
+    run = tmp_path / "run"
+    train(TrainConfig(out=str(run), preset="tiny", steps=2, batch_size=2, crop=(64, 128),
+                      warmup_steps=1, precision="fp32", val_scenes=2,
+                      scenes=[{}, {"min_layers": 0, "max_layers": 1}]))
+    logged = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()][-1]
+    torch.manual_seed(1)
+    other = save_checkpoint(load_model("random:tiny"), tmp_path / "other.safetensors",
+                            provenance="test", licence=PROJECT_LICENCE)
+    found = judge.validation(run, {"run": run / "model.safetensors", "other": other})
+    for key in ("epe", "bad1", "bad2", "bad3"):
+        assert found["run"][key] == pytest.approx(logged["val"][key], rel=1e-4, abs=1e-4)
+    assert found["other"]["epe"] != pytest.approx(found["run"]["epe"], rel=1e-3)
+    # a folder without a training config says why instead of validating
+    assert "does not give a training config" in judge.validation(tmp_path, {"other": other})
