@@ -20,10 +20,11 @@ the texture folder, so it runs with the first folder only.
                                 [--cache-dir DIR]
 
 Prints each candidate's validation on the run's own held-out scenes (the trainer's figures,
-in fp32: the stage's log validates in its training precision, and only on the stage), then,
-for each folder, a markdown table in the model card's form (each cell: network EPE / bad@2 /
-bad@8, refined EPE / refined bad@2), then each candidate's verdict. The validation is
-reported, not ruled on: the scenes are the run's training kind, not the tuning sets.
+in fp32, with the run's texture folder as it is now; the run's log has them for the stage
+alone, in its training precision), then, for each folder, a markdown table in the model
+card's form (each cell: network EPE / bad@2 / bad@8, refined EPE / refined bad@2), then
+each candidate's verdict. The validation is reported, not ruled on: its scenes are of the
+kind the run trained on, not the tuning sets.
 --cache-dir keeps every candidate's predictions (`tune_refine.py --cache`), so that a rerun
 with other weights only runs the new ones.
 """
