@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import sys
 
 import pytest
 import torch
+from safetensors import safe_open
 
 from model import load_model
 from model.checkpoint import PROJECT_LICENCE, save_checkpoint
+from model.train import TrainConfig, train
 
 
 def _figures(epe=1.0, refined_epe=0.8, bad8=3.0, bad2=6.0, refined_bad2=5.0):
@@ -54,8 +57,6 @@ def test_a_blend_is_judged_as_the_fp16_file_the_export_would_ship(tmp_path, benc
                            tmp_path / "blend.safetensors")
     blended = load_model(out).state_dict()
     ours, theirs = run.state_dict(), load_model(default_path).state_dict()
-    from safetensors import safe_open
-
     with safe_open(str(out), "pt") as f:
         stored = {k: f.get_tensor(k).dtype for k in f.keys()}  # noqa: SIM118
     floats = [k for k, v in ours.items() if v.is_floating_point()]
@@ -92,10 +93,6 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, monkeypatch, capsys
 
 def test_validation_gives_the_trainers_figures_on_the_runs_own_scenes(tmp_path, bench) -> None:
     judge = bench("judge_stage")
-    import json
-
-    from model.train import TrainConfig, train
-
     run = tmp_path / "run"
     train(TrainConfig(out=str(run), preset="tiny", steps=2, batch_size=2, crop=(64, 128),
                       warmup_steps=1, precision="fp32", val_scenes=2,
