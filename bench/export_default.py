@@ -216,6 +216,22 @@ def blend_weights(model, other, weight: float) -> None:
     model.load_state_dict(blended)
 
 
+def average_weights(model, others) -> None:
+    """In place: each floating-point tensor of `model` becomes the mean of its own and
+    every one of `others`' (fp32 arithmetic, stored back in `model`'s dtype); other tensors
+    stay. For runs that started from the same weights and differ only in their streams."""
+    others = list(others)
+    if any(other.config != model.config for other in others):
+        raise ValueError("average: the models have different configs")
+    states = [other.state_dict() for other in others]
+    averaged = {
+        k: (sum((s[k].float() for s in states), v.float()) / (len(states) + 1)).to(v.dtype)
+        if v.is_floating_point() else v
+        for k, v in model.state_dict().items()
+    }
+    model.load_state_dict(averaged)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)

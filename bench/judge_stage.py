@@ -16,8 +16,14 @@ benchmark (`bench/default_model.py`) runs on anything. The synthetic set does no
 the texture folder, so it runs with the first folder only.
 
     python bench/judge_stage.py runs/NEW [--blend 0.1 0.2 0.3] [--alone]
+                                [--average-with RUN [RUN ...]]
                                 [--texture-dir DIR [DIR ...]] [--sets NAME ...]
                                 [--cache-dir DIR]
+
+--average-with puts in the run's place the mean of its weights and those runs' (each
+floating-point tensor, `export_default.average_weights`): for runs that started from the
+same weights on the same mixture and differ only in their streams. The blends and --alone
+then judge that average; the validation still draws the first run's scenes.
 
 Prints each candidate's validation on the run's own held-out scenes (the trainer's figures,
 in fp32, with the run's texture folder as it is now; the run's log has them for the stage
@@ -39,7 +45,7 @@ import tempfile
 from pathlib import Path
 
 import torch
-from export_default import blend_weights  # bench/ is on sys.path when run as a script
+from export_default import average_weights, blend_weights  # bench/ is on sys.path as a script
 from tune_refine import TEXTURES, pooled, predictions, sets_digest, tuning_sets
 
 from model import UniTT, load_model
@@ -119,12 +125,21 @@ def table(columns: dict[str, Figures]) -> str:
     return "\n".join(lines)
 
 
+def run_weights(run: Path) -> Path | None:
+    """The weights a run folder holds: the checkpoint first, as the export reads it (a
+    finished run's model.safetensors is the same weights), or None."""
+    return next((run / f for f in ("checkpoint.pt", "model.safetensors")
+                 if (run / f).is_file()), None)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="the stage's run folder (unitt train --out)")
     parser.add_argument("--blend", type=float, nargs="*", default=[0.1, 0.2, 0.3],
                         help="the run's shares to judge (default: 0.1 0.2 0.3)")
     parser.add_argument("--alone", action="store_true", help="judge the run's weights too")
+    parser.add_argument("--average-with", type=Path, nargs="+", default=[], metavar="RUN",
+                        help="judge the mean of the run's weights and these runs' instead")
     parser.add_argument("--texture-dir", type=Path, nargs="+", default=[TEXTURES],
                         help="texture folders of the cluttered, sharp and texture sets")
     parser.add_argument("--sets", nargs="*", default=None, help="default: all four")
@@ -135,21 +150,28 @@ def main() -> None:
         parser.error(f"--blend weights must be in (0, 1] (the run's share), got {bad}")
     if not args.blend and not args.alone:
         parser.error("nothing to judge: give --blend weights or --alone")
-    # the checkpoint first, as the export reads it; a finished run's model.safetensors is
-    # the same weights
-    run_weights = next((args.run / f for f in ("checkpoint.pt", "model.safetensors")
-                        if (args.run / f).is_file()), None)
-    if run_weights is None:
-        parser.error(f"{args.run} holds no checkpoint.pt or model.safetensors: give the "
-                     "folder that `unitt train --out` wrote")
-    try:
-        run_model = load_model(run_weights)
-    except Exception as err:  # noqa: BLE001 - whatever the loader says is the message
-        parser.error(f"{run_weights} does not load as a model: {err}")
+    runs = [args.run, *args.average_with]
+    seen = [run.resolve() for run in runs]
+    twice = sorted({str(run) for run, key in zip(runs, seen, strict=True)
+                    if seen.count(key) > 1})
+    if twice:
+        parser.error(f"--average-with: {', '.join(twice)} given twice; name each run once")
     default_model = load_model(DEFAULT_CHECKPOINT)
-    if run_model.config != default_model.config:
-        parser.error(f"{run_weights} is a {run_model.config.name!r} model, not the shipped "
-                     "default's preset: a stage to judge continues the default (--init)")
+    loaded = []
+    for run in runs:
+        weights = run_weights(run)
+        if weights is None:
+            parser.error(f"{run} holds no checkpoint.pt or model.safetensors: give the "
+                         "folder that `unitt train --out` wrote")
+        try:
+            model = load_model(weights)
+        except Exception as err:  # noqa: BLE001 - whatever the loader says is the message
+            parser.error(f"{weights} does not load as a model: {err}")
+        if model.config != default_model.config:
+            parser.error(f"{weights} is a {model.config.name!r} model, not the shipped "
+                         "default's preset: a stage to judge continues the default (--init)")
+        loaded.append((weights, model))
+    (stage_weights, run_model), others = loaded[0], loaded[1:]
     if args.cache_dir is not None:
         args.cache_dir.mkdir(parents=True, exist_ok=True)
 
@@ -168,11 +190,20 @@ def main() -> None:
         folder_sets.append((folder, {k: v for k, v in sets.items() if k in wanted}))
 
     with tempfile.TemporaryDirectory() as tmp:
+        alone = "stage alone"
+        if others:
+            average_weights(run_model, [model for _, model in others])
+            names = ", ".join(str(run) for run in runs)
+            stage_weights = save_checkpoint(run_model, Path(tmp) / "average.safetensors",
+                                            provenance=f"judge_stage: average of {names}",
+                                            licence=PROJECT_LICENCE, dtype=torch.float32)
+            alone = f"average of {len(runs)} runs"
+            print(f"judging the average of {names}", flush=True)
         candidates = {f"blend {w:g} (fp16)": blend_file(run_model, default_model, w,
                                                         Path(tmp) / f"blend{i}.safetensors")
                       for i, w in enumerate(args.blend)}
         if args.alone:
-            candidates = {"stage alone": run_weights, **candidates}
+            candidates = {alone: stage_weights, **candidates}
         checkpoints = {"shipped default (fp16)": DEFAULT_CHECKPOINT, **candidates}
         verdicts: dict[str, list[str]] = {label: [] for label in candidates}
         held_out = validation(args.run, checkpoints)

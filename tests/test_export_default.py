@@ -112,6 +112,23 @@ def test_blend_averages_floating_tensors_and_rejects_bad_weights(bench):
         export.blend_weights(mine, load_model("random:small"), 0.5)
 
 
+def test_average_is_the_mean_of_every_runs_floating_tensors(bench):
+    export = bench("export_default")
+    torch.manual_seed(0)
+    runs = [load_model("random:tiny") for _ in range(3)]
+    states = [{k: v.clone() for k, v in run.state_dict().items()} for run in runs]
+    export.average_weights(runs[0], runs[1:])
+    after = runs[0].state_dict()
+    floats = [k for k, v in states[0].items() if v.is_floating_point()]
+    assert floats and any(not torch.equal(states[0][k], states[2][k]) for k in floats)
+    for k in floats:
+        torch.testing.assert_close(after[k], (states[0][k] + states[1][k] + states[2][k]) / 3)
+    # the others are read, not changed
+    assert all(torch.equal(runs[2].state_dict()[k], states[2][k]) for k in floats)
+    with pytest.raises(ValueError, match="different configs"):
+        export.average_weights(runs[0], [runs[1], load_model("random:small")])
+
+
 def test_continued_default_is_the_files_beside_its_summary_and_must_match_its_hash(tmp_path, bench):
     export = bench("export_default")
     summary = tmp_path / "mine.json"

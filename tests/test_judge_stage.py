@@ -82,6 +82,12 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, monkeypatch, capsys
         ([str(tmp_path / "small")], "is a 'small' model, not the shipped default's preset"),
         ([str(tmp_path / "tiny"), "--texture-dir", str(tmp_path / "none")],
          "is not a folder of .jpg textures"),
+        ([str(tmp_path / "tiny"), "--average-with", str(tmp_path / "missing")],
+         "missing holds no checkpoint.pt"),
+        ([str(tmp_path / "tiny"), "--average-with", str(tmp_path / "small")],
+         "is a 'small' model"),
+        ([str(tmp_path / "tiny"), "--average-with", str(tmp_path / "tiny" / ".")],
+         "given twice; name each run once"),
     ]
     for argv, message in cases:
         monkeypatch.setattr(sys, "argv", ["judge_stage.py", *argv])
@@ -107,3 +113,37 @@ def test_validation_gives_the_trainers_figures_on_the_runs_own_scenes(tmp_path, 
     assert found["other"]["epe"] != pytest.approx(found["run"]["epe"], rel=1e-3)
     # a folder without a training config says why instead of validating
     assert "does not give a training config" in judge.validation(tmp_path, {"other": other})
+
+
+def test_average_with_judges_the_mean_of_the_runs_and_its_blends(tmp_path, monkeypatch, capsys,
+                                                                 bench) -> None:
+    judge = bench("judge_stage")
+    torch.manual_seed(2)
+    runs = {name: load_model("random:tiny") for name in ("a", "b", "c")}
+    for name, model in runs.items():
+        save_checkpoint(model, tmp_path / name / "model.safetensors", provenance="test",
+                        licence=PROJECT_LICENCE)
+    judged = []  # the weights of each checkpoint the tuning sets run, in order
+
+    def fake_figures(sets, checkpoint, cache):
+        judged.append(load_model(checkpoint).state_dict())
+        return {name: _figures() for name in sets}
+
+    monkeypatch.setattr(judge, "tuning_sets", lambda folder: {"textures": []})
+    monkeypatch.setattr(judge, "sets_digest", lambda sets: "0" * 64)
+    monkeypatch.setattr(judge, "figures", fake_figures)
+    monkeypatch.setattr(judge, "validation", lambda run, checkpoints: "not in this test")
+    monkeypatch.setattr(sys, "argv", ["judge_stage.py", str(tmp_path / "a"), "--alone",
+                                      "--blend", "0.5", "--average-with",
+                                      str(tmp_path / "b"), str(tmp_path / "c")])
+    judge.main()
+    out = capsys.readouterr().out
+    assert "average of 3 runs: passes" in out and "blend 0.5 (fp16): passes" in out
+    default, average, blend = judged
+    states = [model.state_dict() for model in runs.values()]
+    floats = [k for k, v in states[0].items() if v.is_floating_point()]
+    for k in floats:
+        mean = (states[0][k] + states[1][k] + states[2][k]) / 3
+        torch.testing.assert_close(average[k], mean)
+        expected = (0.5 * default[k].float() + 0.5 * mean).half().float()
+        torch.testing.assert_close(blend[k].float(), expected, rtol=0, atol=1e-3)
