@@ -19,6 +19,12 @@ not others; the stage's summary records the weight and the hash of the weights a
 The continued default is the files beside its summary (X.json: X.safetensors and
 X_log_summary.jsonl), and its weights must match the hash that summary records.
 
+`--average-with RUN ...` (with `--continues`) ships, in the run's place, the mean of its
+weights and those runs' (`average_weights`; with `--blend`, a share of that mean): runs
+that continued the same default on the same mixture and differ only in their streams. The
+stage records each run averaged in under `average_of` (its log's summary and the sha256 of
+its checkpoint), and the totals count their steps, pairs and time too.
+
 The stored licence is the project's, plus the credit that any stage's texture images ask
 for (the CC BY entries of its texture folder's LICENSES.txt).
 """
@@ -85,18 +91,21 @@ STAGE_KEYS = (
     "wall_clock",
     "gate_threshold_history",
     "blend",
+    "average_of",
 )
 
 
-def log_summary_lines(run: Path, stage: int) -> list[str]:
-    """Every LOG_EVERY-th record and every validation, numbers rounded, tagged by stage."""
+def log_summary_lines(run: Path, stage: int, averaged: int = 0) -> list[str]:
+    """Every LOG_EVERY-th record and every validation, numbers rounded, tagged by stage
+    (and, for the k-th run averaged into it, `averaged`: k)."""
+    tag = {"stage": stage, **({"averaged": averaged} if averaged else {})}
     lines = []
     for line in (run / "log.jsonl").read_text().splitlines():
         record = json.loads(line)
         if record["step"] % LOG_EVERY and "val" not in record:
             continue
         rounded = {k: round(v, 4) if isinstance(v, float) else v for k, v in record.items()}
-        lines.append(json.dumps({"stage": stage, **rounded}))
+        lines.append(json.dumps({**tag, **rounded}))
     return lines
 
 
@@ -116,11 +125,16 @@ def scene_stream(stage: dict) -> tuple:
             float(max_disparity) if max_disparity else None, textures, scenes)
 
 
+def stage_runs(stage: dict) -> list[dict]:
+    """The training runs of a stage: its own, then those averaged into it."""
+    return [stage, *stage.get("average_of", [])]
+
+
 def unique_pairs(stages: list[dict]) -> int:
-    """Distinct training pairs over stages: stages on one stream all start at sample 0, so
-    the stream contributes its longest stage's pairs."""
+    """Distinct training pairs over stages (and the runs averaged into them): runs on one
+    stream all start at sample 0, so the stream contributes its longest run's pairs."""
     longest: dict[tuple, int] = {}
-    for stage in stages:
+    for stage in (run for st in stages for run in stage_runs(st)):
         key = scene_stream(stage)
         longest[key] = max(longest.get(key, 0), stage["pairs_seen"])
     return sum(longest.values())
@@ -130,12 +144,13 @@ def chain_stages(previous: dict, current: dict) -> dict:
     """The summary of a run that continued `previous`: its stages, then totals over them."""
     stages = previous.get("stages") or [{k: previous[k] for k in STAGE_KEYS if k in previous}]
     stages = [*stages, current]
+    runs = [run for stage in stages for run in stage_runs(stage)]
     return {
         "stages": stages,
-        "steps": sum(s["steps"] for s in stages),
-        "pairs_seen": sum(s["pairs_seen"] for s in stages),
+        "steps": sum(r["steps"] for r in runs),
+        "pairs_seen": sum(r["pairs_seen"] for r in runs),
         "unique_pairs": unique_pairs(stages),
-        "train_seconds": sum(s["train_seconds"] for s in stages),
+        "train_seconds": sum(r["train_seconds"] for r in runs),
         "validation": current["validation"],
         "config": current["config"],
     }
@@ -248,11 +263,30 @@ def main() -> None:
         default=None,
         help="ship (1 - W) * the continued default + W * this run's weights",
     )
+    parser.add_argument(
+        "--average-with",
+        type=Path,
+        nargs="+",
+        default=[],
+        metavar="RUN",
+        help="ship the mean of this run's weights and these runs' (with --blend, a share of it)",
+    )
     args = parser.parse_args()
     if args.blend is not None and args.continues is None:
         parser.error("--blend needs --continues (the default whose weights are averaged in)")
     if args.blend is not None and not 0.0 < args.blend <= 1.0:
         parser.error(f"--blend must be in (0, 1] (the run's share), got {args.blend}")
+    if args.average_with and args.continues is None:
+        parser.error("--average-with needs --continues (the default the runs all continued)")
+    runs = [args.run, *args.average_with]
+    for run in runs:
+        missing = [name for name in ("checkpoint.pt", "log.jsonl", "config.json")
+                   if not (run / name).is_file()]
+        if missing:
+            parser.error(f"{run}: no {', '.join(missing)} (give the folder that `unitt "
+                         "train --out` wrote)")
+    if len({run.resolve() for run in runs}) < len(runs):
+        parser.error("--average-with: a run is named twice; name each run once")
     if args.continues is not None:
         try:
             previous, continued_weights, continued_log = continued_default(
@@ -267,6 +301,15 @@ def main() -> None:
         # lines without a stage come from the first run, logged before stages existed
         earlier = [json.dumps({"stage": 1, **json.loads(x)})
                    for x in continued_log.read_text().splitlines()]
+        if args.average_with:
+            try:
+                average_weights(model, [load_model(r / "checkpoint.pt")
+                                        for r in args.average_with])
+            except ValueError as err:
+                parser.error(str(err))
+            summary["average_of"] = [
+                {**summarise_log(r), "weights_sha256": file_sha256(r / "checkpoint.pt")}
+                for r in args.average_with]
         if args.blend is not None:
             try:
                 blend_weights(model, load_model(continued_weights), args.blend)
@@ -285,6 +328,8 @@ def main() -> None:
                   f"{repeats} (same seed, generator settings and textures): pass a new "
                   "--seed to `unitt train` for new scenes")
     log_lines = earlier + log_summary_lines(args.run, stage=stage)
+    for k, run in enumerate(args.average_with, start=1):
+        log_lines += log_summary_lines(run, stage=stage, averaged=k)
     epe32 = held_out_epe(model, args.scenes)
     with tempfile.TemporaryDirectory() as tmp:
         half = save_checkpoint(

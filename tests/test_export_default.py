@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -40,11 +41,30 @@ def test_a_continued_run_sums_steps_pairs_and_time_over_its_stages(tmp_path, ben
     assert [s["steps"] for s in third["stages"]] == [100, 60, 60] and third["steps"] == 220
 
 
+def test_runs_averaged_into_a_stage_count_in_the_totals_and_their_streams(tmp_path, bench):
+    export = bench("export_default")
+    first = export.summarise_log(_run(tmp_path, 100, batch=8))
+    second = export.summarise_log(_run(tmp_path, 60, batch=4))
+    other = {**export.summarise_log(_run(tmp_path, 50, batch=4)),
+             "config": {"batch_size": 4, "steps": 50, "seed": 9}}
+    chained = export.chain_stages(first, {**second, "average_of": [other]})
+    assert chained["steps"] == 100 + 60 + 50
+    assert chained["pairs_seen"] == 100 * 8 + 60 * 4 + 50 * 4
+    assert chained["train_seconds"] == 200 + 60 + 50
+    # the two stages share a stream (the longer one's 800 pairs); seed 9 is one of its own
+    assert chained["unique_pairs"] == 800 + 200
+    same_stream = {**other, "config": {"batch_size": 4, "steps": 50}}
+    assert export.unique_pairs([first, {**second, "average_of": [same_stream]}]) == 800
+
+
 def test_the_log_summary_keeps_every_50th_step_and_every_validation(tmp_path, bench):
     export = bench("export_default")
     lines = [json.loads(x) for x in export.log_summary_lines(_run(tmp_path, 120, 8), stage=2)]
     assert [r["step"] for r in lines] == [50, 100, 120]
     assert all(r["stage"] == 2 for r in lines) and "val" in lines[-1]
+    assert all("averaged" not in r for r in lines)
+    tagged = [json.loads(x) for x in export.log_summary_lines(tmp_path / "run120", 2, 1)]
+    assert all(r["stage"] == 2 and r["averaged"] == 1 for r in tagged)
 
 
 def test_unique_pairs_count_a_repeated_pair_stream_once(tmp_path, bench):
@@ -199,3 +219,56 @@ def test_credits_recorded_at_an_export_stand_for_a_folder_gone_since(tmp_path, c
     assert export.licence_with_credits([untextured]) == export.PROJECT_LICENCE
     assert "cannot credit" not in capsys.readouterr().out  # recorded: nothing to warn about
     assert "texture_credits" not in export.summarise_log(run)  # no listing: none recorded
+
+
+def test_an_average_of_runs_ships_their_mean_and_records_every_run(tmp_path, monkeypatch,
+                                                                   capsys, bench):
+    export = bench("export_default")
+    from model.checkpoint import PROJECT_LICENCE, file_sha256, save_checkpoint
+    from model.train import TrainConfig, train
+
+    torch.manual_seed(3)
+    start = save_checkpoint(load_model("random:tiny"), tmp_path / "prev.safetensors",
+                            provenance="test", licence=PROJECT_LICENCE, dtype=torch.float16)
+    (tmp_path / "prev_log_summary.jsonl").write_text(json.dumps({"step": 50, "loss": 1.0}))
+    (tmp_path / "prev.json").write_text(json.dumps(
+        {"steps": 50, "pairs_seen": 400, "train_seconds": 10, "validation": [],
+         "config": {"seed": 0}, "sha256": file_sha256(start)}))
+    runs = []
+    for seed in (4, 5):
+        run = tmp_path / f"run{seed}"
+        train(TrainConfig(out=str(run), preset="tiny", init=str(start), steps=2, batch_size=2,
+                          crop=(64, 128), warmup_steps=1, lr=0.05, precision="fp32",
+                          val_scenes=1, seed=seed))
+        runs.append(run)
+    out = tmp_path / "out" / "default.safetensors"
+    monkeypatch.setattr(export, "DEFAULT_CHECKPOINT", out)
+    monkeypatch.setattr(export, "LOG_SUMMARY", out.with_name("default_log_summary.jsonl"))
+    argv = ["export_default.py", str(runs[0]), "--continues", str(tmp_path / "prev.json"),
+            "--scenes", "1"]
+
+    for extra, message in ((["--average-with", str(runs[0])], "named twice"),
+                           (["--average-with", str(tmp_path)], "no checkpoint.pt")):
+        monkeypatch.setattr(sys, "argv", [*argv, *extra])
+        with pytest.raises(SystemExit):
+            export.main()
+        assert message in capsys.readouterr().err and not out.exists()
+
+    monkeypatch.setattr(sys, "argv", [*argv, "--average-with", str(runs[1]), "--blend", "0.5"])
+    export.main()
+    summary = json.loads(out.with_suffix(".json").read_text())
+    stage = summary["stages"][-1]
+    assert [r["config"]["seed"] for r in stage["average_of"]] == [5]
+    assert stage["average_of"][0]["weights_sha256"] == file_sha256(runs[1] / "checkpoint.pt")
+    assert summary["steps"] == 50 + 2 + 2 and summary["pairs_seen"] == 400 + 4 + 4
+    shipped = load_model(out).state_dict()
+    a, b = (load_model(r / "checkpoint.pt").state_dict() for r in runs)
+    prev = load_model(start).state_dict()
+    # far enough apart that shipping either run alone would fail the comparison below
+    assert max((a[k] - b[k]).abs().max().item() for k in a if a[k].is_floating_point()) > 0.05
+    for k, v in shipped.items():
+        if v.is_floating_point():
+            expected = 0.5 * prev[k].float() + 0.5 * (a[k] + b[k]).float() / 2
+            torch.testing.assert_close(v.float(), expected, rtol=0, atol=2e-3)
+    logged = [json.loads(x) for x in export.LOG_SUMMARY.read_text().splitlines()]
+    assert {r.get("averaged", 0) for r in logged if r["stage"] == 2} == {0, 1}
