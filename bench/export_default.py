@@ -170,11 +170,11 @@ def folder_credits(folder: str | None) -> list[str] | None:
 
 def licence_with_credits(stages: list[dict]) -> str:
     """The weights' licence, with the credit that their training textures ask for: each
-    stage's `texture_credits`, recorded at its export, or else its texture folder's
-    (`folder_credits`)."""
+    stage's (and each run averaged into one's) `texture_credits`, recorded at its export,
+    or else its texture folder's (`folder_credits`)."""
     credits: list[str] = []
     looked_up: dict[str, list[str] | None] = {}
-    for stage in stages:
+    for stage in (run for st in stages for run in stage_runs(st)):
         asked = stage.get("texture_credits")
         if asked is None:
             folder = stage.get("config", {}).get("texture_dir")

@@ -192,6 +192,8 @@ def test_the_licence_carries_the_credit_that_texture_images_ask_for(tmp_path, ca
     assert licence.count("china.jpg (scikit-learn): CC BY 2.0") == 1  # once, however many stages
     assert "photograph by someone, https://www.flickr.com/photos/someone/1/" in licence
     assert "brick.png" not in licence  # CC0 asks for no credit
+    averaged_in = export.licence_with_credits([plain, {**plain, "average_of": [textured]}])
+    assert "china.jpg (scikit-learn): CC BY 2.0" in averaged_in  # a run averaged in counts
     gone = {"config": {"texture_dir": str(tmp_path / "gone")}}
     assert export.licence_with_credits([gone]) == export.PROJECT_LICENCE
     assert "cannot credit" in capsys.readouterr().out  # and says so
