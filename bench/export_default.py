@@ -125,16 +125,22 @@ def scene_stream(stage: dict) -> tuple:
             float(max_disparity) if max_disparity else None, textures, scenes)
 
 
-def stage_runs(stage: dict) -> list[dict]:
-    """The training runs of a stage: its own, then those averaged into it."""
-    return [stage, *stage.get("average_of", [])]
+def training_runs(stages: list[dict]) -> list[dict]:
+    """Every training run of `stages`: each stage's own, then those averaged into it."""
+    return [run for stage in stages for run in [stage, *stage.get("average_of", [])]]
+
+
+def named_twice(runs: list[Path]) -> list[str]:
+    """The run folders that `runs` names more than once (by their resolved paths)."""
+    seen = [run.resolve() for run in runs]
+    return sorted({str(run) for run, key in zip(runs, seen, strict=True) if seen.count(key) > 1})
 
 
 def unique_pairs(stages: list[dict]) -> int:
     """Distinct training pairs over stages (and the runs averaged into them): runs on one
     stream all start at sample 0, so the stream contributes its longest run's pairs."""
     longest: dict[tuple, int] = {}
-    for stage in (run for st in stages for run in stage_runs(st)):
+    for stage in training_runs(stages):
         key = scene_stream(stage)
         longest[key] = max(longest.get(key, 0), stage["pairs_seen"])
     return sum(longest.values())
@@ -144,7 +150,7 @@ def chain_stages(previous: dict, current: dict) -> dict:
     """The summary of a run that continued `previous`: its stages, then totals over them."""
     stages = previous.get("stages") or [{k: previous[k] for k in STAGE_KEYS if k in previous}]
     stages = [*stages, current]
-    runs = [run for stage in stages for run in stage_runs(stage)]
+    runs = training_runs(stages)
     return {
         "stages": stages,
         "steps": sum(r["steps"] for r in runs),
@@ -174,7 +180,7 @@ def licence_with_credits(stages: list[dict]) -> str:
     or else its texture folder's (`folder_credits`)."""
     credits: list[str] = []
     looked_up: dict[str, list[str] | None] = {}
-    for stage in (run for st in stages for run in stage_runs(st)):
+    for stage in training_runs(stages):
         asked = stage.get("texture_credits")
         if asked is None:
             folder = stage.get("config", {}).get("texture_dir")
@@ -285,8 +291,9 @@ def main() -> None:
         if missing:
             parser.error(f"{run}: no {', '.join(missing)} (give the folder that `unitt "
                          "train --out` wrote)")
-    if len({run.resolve() for run in runs}) < len(runs):
-        parser.error("--average-with: a run is named twice; name each run once")
+    twice = named_twice(runs)
+    if twice:
+        parser.error(f"--average-with: {', '.join(twice)} given twice; name each run once")
     if args.continues is not None:
         try:
             previous, continued_weights, continued_log = continued_default(

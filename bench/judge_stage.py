@@ -45,7 +45,11 @@ import tempfile
 from pathlib import Path
 
 import torch
-from export_default import average_weights, blend_weights  # bench/ is on sys.path as a script
+from export_default import (  # bench/ is on sys.path when run as a script
+    average_weights,
+    blend_weights,
+    named_twice,
+)
 from tune_refine import TEXTURES, pooled, predictions, sets_digest, tuning_sets
 
 from model import UniTT, load_model
@@ -151,9 +155,7 @@ def main() -> None:
     if not args.blend and not args.alone:
         parser.error("nothing to judge: give --blend weights or --alone")
     runs = [args.run, *args.average_with]
-    seen = [run.resolve() for run in runs]
-    twice = sorted({str(run) for run, key in zip(runs, seen, strict=True)
-                    if seen.count(key) > 1})
+    twice = named_twice(runs)
     if twice:
         parser.error(f"--average-with: {', '.join(twice)} given twice; name each run once")
     default_model = load_model(DEFAULT_CHECKPOINT)

@@ -249,7 +249,7 @@ def test_an_average_of_runs_ships_their_mean_and_records_every_run(tmp_path, mon
     argv = ["export_default.py", str(runs[0]), "--continues", str(tmp_path / "prev.json"),
             "--scenes", "1"]
 
-    for extra, message in ((["--average-with", str(runs[0])], "named twice"),
+    for extra, message in ((["--average-with", str(runs[0])], "given twice"),
                            (["--average-with", str(tmp_path)], "no checkpoint.pt")):
         monkeypatch.setattr(sys, "argv", [*argv, *extra])
         with pytest.raises(SystemExit):
