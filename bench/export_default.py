@@ -21,7 +21,7 @@ X_log_summary.jsonl), and its weights must match the hash that summary records.
 
 `--average-with RUN ...` (with `--continues`) ships, in the run's place, the mean of its
 weights and those runs' (`average_weights`; with `--blend`, a share of that mean): runs
-that continued the same default on the same mixture and differ only in their streams. The
+that continued the same default, on new streams of one scene mixture or of several. The
 stage records each run averaged in under `average_of` (its log's summary and the sha256 of
 its checkpoint), and the totals count their steps, pairs and time too.
 
@@ -240,7 +240,8 @@ def blend_weights(model, other, weight: float) -> None:
 def average_weights(model, others) -> None:
     """In place: each floating-point tensor of `model` becomes the mean of its own and
     every one of `others`' (fp32 arithmetic, stored back in `model`'s dtype); other tensors
-    stay. For runs that started from the same weights and differ only in their streams."""
+    stay. For runs that started from the same weights (a mean of unrelated weights is not a
+    model)."""
     others = list(others)
     if any(other.config != model.config for other in others):
         raise ValueError("average: the models have different configs")

@@ -22,7 +22,7 @@ the texture folder, so it runs with the first folder only.
 
 --average-with puts in the run's place the mean of its weights and those runs' (each
 floating-point tensor, `export_default.average_weights`): for runs that started from the
-same weights on the same mixture and differ only in their streams. The blends and --alone
+same weights, on new streams of one scene mixture or of several. The blends and --alone
 then judge that average; the validation still draws the first run's scenes.
 
 Prints each candidate's validation on the run's own held-out scenes (the trainer's figures,
