@@ -23,7 +23,10 @@ X_log_summary.jsonl), and its weights must match the hash that summary records.
 weights and those runs' (`average_weights`; with `--blend`, a share of that mean): runs
 that continued the same default, on new streams of one scene mixture or of several. The
 stage records each run averaged in under `average_of` (its log's summary and the sha256 of
-its checkpoint), and the totals count their steps, pairs and time too.
+its checkpoint), and the totals count their steps, pairs and time too. With `--continues`,
+each run (the averaged ones too) whose checkpoint records the sha256 of its `--init` must
+have started from the weights the continued summary records, or the export is refused; the
+stage keeps that sha256 as `init_sha256`.
 
 The stored licence is the project's, plus the credit that any stage's texture images ask
 for (the CC BY entries of its texture folder's LICENSES.txt).
@@ -39,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import safe_open
 
 from model import Predictor, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
@@ -134,6 +138,42 @@ def named_twice(runs: list[Path]) -> list[str]:
     """The run folders that `runs` names more than once (by their resolved paths)."""
     seen = [run.resolve() for run in runs]
     return sorted({str(run) for run, key in zip(runs, seen, strict=True) if seen.count(key) > 1})
+
+
+def recorded_start(run: Path) -> str | None:
+    """The sha256 of the weights a run started from (`unitt train --init`), as the trainer
+    recorded it in the run's checkpoint.pt (or, without one, its model.safetensors); None
+    for a run from scratch or one trained before the trainer recorded it. OSError or
+    ValueError where the file does not read."""
+    checkpoint, final = run / "checkpoint.pt", run / "model.safetensors"
+    if checkpoint.is_file():
+        try:
+            state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        except Exception as err:  # noqa: BLE001 - unpickling raises many kinds
+            raise ValueError(f"{checkpoint} does not load: {err}") from None
+        return state.get("init_sha256") if isinstance(state, dict) else None
+    if final.is_file():
+        with safe_open(str(final), framework="pt") as f:
+            meta = json.loads((f.metadata() or {}).get("unitt", "{}"))
+        return meta.get("init_sha256")
+    return None
+
+
+def start_problems(starts: dict[Path, str | None], default_sha256: str | None) -> list[str]:
+    """What is wrong with the recorded starts of runs that are to be averaged with each other
+    and with a default (`default_sha256`, the sha256 of its weights, where known): each run
+    that records its start must have started from the default's weights, or, where those
+    are not known, from the same weights as the others. Runs that record none are not
+    checked (the caller says so)."""
+    known = {run: sha for run, sha in starts.items() if sha}
+    if default_sha256:
+        return [f"{run} started from weights {sha[:12]}..., not the default's "
+                f"({default_sha256[:12]}...)" for run, sha in known.items()
+                if sha != default_sha256]
+    if len(set(known.values())) > 1:
+        return ["the runs started from different weights: " + ", ".join(
+            f"{run} from {sha[:12]}..." for run, sha in known.items())]
+    return []
 
 
 def unique_pairs(stages: list[dict]) -> int:
@@ -301,8 +341,24 @@ def main() -> None:
                 args.continues, blend=args.blend is not None)
         except ValueError as err:
             parser.error(str(err))
+    try:
+        starts = {run: recorded_start(run) for run in runs}
+    except (OSError, ValueError) as err:
+        parser.error(str(err))
+    if args.continues is not None:
+        problems = start_problems(starts, previous.get("sha256"))
+        if problems:
+            parser.error("; ".join(problems) + f": export with --continues {args.continues} "
+                         "only runs that started from the weights it describes (`unitt train "
+                         "--init` those weights)")
+        unchecked = [str(run) for run, sha in starts.items() if sha is None]
+        if unchecked:
+            print(f"note: {', '.join(unchecked)} record(s) no start (trained before runs "
+                  f"recorded their --init's sha256), so not checked against {args.continues}")
     model = load_model(args.run / "checkpoint.pt")
     summary = summarise_log(args.run)
+    if starts[args.run]:
+        summary["init_sha256"] = starts[args.run]
     earlier, stage = [], 1
     if args.continues is not None:
         stage = len(previous.get("stages", [None])) + 1
@@ -316,7 +372,8 @@ def main() -> None:
             except ValueError as err:
                 parser.error(str(err))
             summary["average_of"] = [
-                {**summarise_log(r), "weights_sha256": file_sha256(r / "checkpoint.pt")}
+                {**summarise_log(r), "weights_sha256": file_sha256(r / "checkpoint.pt"),
+                 **({"init_sha256": starts[r]} if starts[r] else {})}
                 for r in args.average_with]
         if args.blend is not None:
             try:

@@ -23,7 +23,10 @@ the texture folder, so it runs with the first folder only.
 --average-with puts in the run's place the mean of its weights and those runs' (each
 floating-point tensor, `export_default.average_weights`): for runs that started from the
 same weights, on new streams of one scene mixture or of several. The blends and --alone
-then judge that average; the validation still draws the first run's scenes.
+then judge that average; the validation still draws the first run's scenes. Every run must
+have started from the shipped default: one whose checkpoint records the sha256 of another
+`--init` is refused, and one that records none (trained before runs recorded it) is named
+as not checked.
 
 Prints each candidate's validation on the run's own held-out scenes (the trainer's figures,
 in fp32, with the run's texture folder as it is now; the run's log has them for the stage
@@ -49,6 +52,8 @@ from export_default import (  # bench/ is on sys.path when run as a script
     average_weights,
     blend_weights,
     named_twice,
+    recorded_start,
+    start_problems,
 )
 from tune_refine import TEXTURES, pooled, predictions, sets_digest, tuning_sets
 
@@ -173,6 +178,18 @@ def main() -> None:
             parser.error(f"{weights} is a {model.config.name!r} model, not the shipped "
                          "default's preset: a stage to judge continues the default (--init)")
         loaded.append((weights, model))
+    try:
+        starts = {run: recorded_start(run) for run in runs}
+    except (OSError, ValueError) as err:
+        parser.error(str(err))
+    problems = start_problems(starts, file_sha256(DEFAULT_CHECKPOINT))
+    if problems:
+        parser.error("; ".join(problems) + ": a stage to judge continues the shipped default "
+                     f"(`unitt train --init {DEFAULT_CHECKPOINT}`)")
+    unchecked = [str(run) for run, sha in starts.items() if sha is None]
+    if unchecked:
+        print(f"note: {', '.join(unchecked)} record(s) no start (trained before runs recorded "
+              "their --init's sha256), so not checked against the shipped default", flush=True)
     (stage_weights, run_model), others = loaded[0], loaded[1:]
     if args.cache_dir is not None:
         args.cache_dir.mkdir(parents=True, exist_ok=True)

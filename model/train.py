@@ -24,7 +24,14 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from .checkpoint import PROJECT_LICENCE, build_model, load_model, save_checkpoint
+from .checkpoint import (
+    DEFAULT_CHECKPOINT,
+    PROJECT_LICENCE,
+    build_model,
+    file_sha256,
+    load_model,
+    save_checkpoint,
+)
 from .config import get_preset
 from .data.batches import BatchPlan, DatasetBatches, SyntheticBatches
 from .data.synthetic import check_scene_overrides
@@ -218,6 +225,15 @@ def make_model(cfg: TrainConfig) -> UniTT:
     return model
 
 
+def init_sha256(init: str | None) -> str | None:
+    """The sha256 of the file a run starts from (`--init`; None from scratch), which the run
+    records so that runs averaged later can be checked to share their start (a path alone
+    does not say: the shipped default's file changes with every stage that ships)."""
+    if init is None or init.startswith("random:"):
+        return None
+    return file_sha256(DEFAULT_CHECKPOINT if init == "default" else init)
+
+
 def make_batches(cfg: TrainConfig, plan: BatchPlan, device: torch.device):
     if cfg.dataset == "synthetic":
         return SyntheticBatches(cfg.crop, plan, device, cfg.texture_dir, cfg.max_disparity,
@@ -276,6 +292,7 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
 
     torch.manual_seed(cfg.seed)  # the from-scratch init
     model = make_model(cfg).to(device).train()
+    started_from = init_sha256(cfg.init)
     optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr,
                                   betas=cfg.betas)
     scaler = torch.amp.GradScaler("cuda", enabled=cfg.precision == "fp16")
@@ -301,6 +318,7 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
         optimizer.load_state_dict(state["optimizer"])
         scaler.load_state_dict(state["scaler"])
         start_step = state["step"]
+        started_from = state.get("init_sha256")  # None: a run begun before it was recorded
     if ddp.main:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
@@ -320,7 +338,8 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
             atomic_torch_save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                                "scaler": scaler.state_dict(), "step": step,
                                "config": cfg.to_dict(), "model_config": model.config.to_dict(),
-                               "texture_digest": textures, "rng": torch.get_rng_state()},
+                               "texture_digest": textures, "init_sha256": started_from,
+                               "rng": torch.get_rng_state()},
                               ckpt_path)
 
     step = start_step
@@ -379,7 +398,7 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
         save_checkpoint(model, final, provenance=(
             f"unitt train: preset {cfg.preset}, dataset {cfg.dataset}, {cfg.steps} steps x "
             f"{plan.batch_size * ddp.world_size} pairs, seed {cfg.seed}"),
-            licence=PROJECT_LICENCE, train_config=cfg.to_dict())
+            licence=PROJECT_LICENCE, train_config=cfg.to_dict(), init_sha256=started_from)
     if ddp.world_size > 1:
         dist.barrier()
     return final

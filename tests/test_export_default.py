@@ -256,10 +256,24 @@ def test_an_average_of_runs_ships_their_mean_and_records_every_run(tmp_path, mon
             export.main()
         assert message in capsys.readouterr().err and not out.exists()
 
+    # a default that records other weights than the runs started from is not theirs
+    (tmp_path / "other_log_summary.jsonl").write_text(json.dumps({"step": 50, "loss": 1.0}))
+    (tmp_path / "other.json").write_text(json.dumps(
+        {"steps": 50, "pairs_seen": 400, "train_seconds": 10, "validation": [],
+         "config": {"seed": 0}, "sha256": "f" * 64}))
+    monkeypatch.setattr(sys, "argv", [*argv[:2], "--continues", str(tmp_path / "other.json"),
+                                      "--average-with", str(runs[1])])
+    with pytest.raises(SystemExit):
+        export.main()
+    err = capsys.readouterr().err
+    assert f"{runs[0]} started from weights {file_sha256(start)[:12]}" in err
+    assert f"{runs[1]} started from" in err and "ffffffffffff" in err and not out.exists()
+
     monkeypatch.setattr(sys, "argv", [*argv, "--average-with", str(runs[1]), "--blend", "0.5"])
     export.main()
     summary = json.loads(out.with_suffix(".json").read_text())
     stage = summary["stages"][-1]
+    assert stage["init_sha256"] == stage["average_of"][0]["init_sha256"] == file_sha256(start)
     assert [r["config"]["seed"] for r in stage["average_of"]] == [5]
     assert stage["average_of"][0]["weights_sha256"] == file_sha256(runs[1] / "checkpoint.pt")
     assert summary["steps"] == 50 + 2 + 2 and summary["pairs_seen"] == 400 + 4 + 4

@@ -10,7 +10,7 @@ import torch
 from safetensors import safe_open
 
 from model import load_model
-from model.checkpoint import PROJECT_LICENCE, save_checkpoint
+from model.checkpoint import PROJECT_LICENCE, file_sha256, save_checkpoint
 from model.train import TrainConfig, train
 
 
@@ -139,6 +139,7 @@ def test_average_with_judges_the_mean_of_the_runs_and_its_blends(tmp_path, monke
     judge.main()
     out = capsys.readouterr().out
     assert "average of 3 runs: passes" in out and "blend 0.5 (fp16): passes" in out
+    assert f"{tmp_path / 'a'}, {tmp_path / 'b'}, {tmp_path / 'c'} record(s) no start" in out
     default, average, blend = judged
     states = [model.state_dict() for model in runs.values()]
     floats = [k for k, v in states[0].items() if v.is_floating_point()]
@@ -147,3 +148,25 @@ def test_average_with_judges_the_mean_of_the_runs_and_its_blends(tmp_path, monke
         torch.testing.assert_close(average[k], mean)
         expected = (0.5 * default[k].float() + 0.5 * mean).half().float()
         torch.testing.assert_close(blend[k].float(), expected, rtol=0, atol=1e-3)
+
+
+
+def test_runs_that_did_not_start_from_the_shipped_default_are_refused(tmp_path, monkeypatch,
+                                                                      capsys, bench) -> None:
+    judge = bench("judge_stage")
+    from model.checkpoint import DEFAULT_CHECKPOINT
+
+    shipped = file_sha256(DEFAULT_CHECKPOINT)
+    for name, start in (("ours", shipped), ("theirs", "e" * 64)):
+        save_checkpoint(load_model("default"), tmp_path / name / "model.safetensors",
+                        provenance="test", licence=PROJECT_LICENCE, init_sha256=start)
+    monkeypatch.setattr(judge, "tuning_sets", lambda folder: {"textures": []})
+    monkeypatch.setattr(judge, "figures", lambda *a: pytest.fail("judged a refused run"))
+    monkeypatch.setattr(sys, "argv", ["judge_stage.py", str(tmp_path / "ours"), "--alone",
+                                      "--average-with", str(tmp_path / "theirs")])
+    with pytest.raises(SystemExit):
+        judge.main()
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'theirs'} started from weights eeeeeeeeeeee..., not the default's " \
+           f"({shipped[:12]}...)" in err
+    assert f"{tmp_path / 'ours'} started" not in err

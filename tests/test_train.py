@@ -73,6 +73,35 @@ def test_written_checkpoint_loads_and_predicts(tmp_path):
         assert torch.equal(v, state[k]), k
 
 
+def test_a_run_records_the_sha256_of_the_weights_it_started_from(tmp_path):
+    from model.checkpoint import PROJECT_LICENCE, file_sha256, save_checkpoint
+
+    start = train(TrainConfig(out=str(tmp_path / "scratch"), **{**FAST, "steps": 1}))
+    scratch = torch.load(tmp_path / "scratch" / "checkpoint.pt", weights_only=True)
+    assert scratch["init_sha256"] is None and load_model(start).metadata["init_sha256"] is None
+    began = file_sha256(start)
+
+    class Crash(Exception):
+        pass
+
+    def crash_at_step_4(record):
+        if record["step"] == 4:
+            raise Crash
+
+    run = tmp_path / "run"
+    with pytest.raises(Crash):
+        train(TrainConfig(out=str(run), init=str(start), **FAST), crash_at_step_4)
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["init_sha256"] == began
+    # the file at the --init path changes (as the shipped default does when a stage ships):
+    # the resumed run still records the weights it began from, not the file's new hash
+    torch.manual_seed(9)
+    save_checkpoint(load_model("random:tiny"), start, provenance="test", licence=PROJECT_LICENCE)
+    assert file_sha256(start) != began
+    final = train(TrainConfig(out=str(run), init=str(start), **FAST), resume=True)
+    assert load_model(final).metadata["init_sha256"] == began
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["init_sha256"] == began
+
+
 def test_disparity_only_run_uses_no_mask(tmp_path):
     train(TrainConfig(out=str(tmp_path), reconstruction=False, consistency=False, **FAST))
     for record in read_log(tmp_path):
