@@ -42,7 +42,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import safe_open
 
 from model import Predictor, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
@@ -140,31 +139,13 @@ def named_twice(runs: list[Path]) -> list[str]:
     return sorted({str(run) for run, key in zip(runs, seen, strict=True) if seen.count(key) > 1})
 
 
-def recorded_start(run: Path) -> str | None:
-    """The sha256 of the weights a run started from (`unitt train --init`), as the trainer
-    recorded it in the run's checkpoint.pt (or, without one, its model.safetensors); None
-    for a run from scratch or one trained before the trainer recorded it. OSError or
-    ValueError where the file does not read."""
-    checkpoint, final = run / "checkpoint.pt", run / "model.safetensors"
-    if checkpoint.is_file():
-        try:
-            state = torch.load(checkpoint, map_location="cpu", weights_only=True)
-        except Exception as err:  # noqa: BLE001 - unpickling raises many kinds
-            raise ValueError(f"{checkpoint} does not load: {err}") from None
-        return state.get("init_sha256") if isinstance(state, dict) else None
-    if final.is_file():
-        with safe_open(str(final), framework="pt") as f:
-            meta = json.loads((f.metadata() or {}).get("unitt", "{}"))
-        return meta.get("init_sha256")
-    return None
-
-
 def start_problems(starts: dict[Path, str | None], default_sha256: str | None) -> list[str]:
-    """What is wrong with the recorded starts of runs that are to be averaged with each other
-    and with a default (`default_sha256`, the sha256 of its weights, where known): each run
-    that records its start must have started from the default's weights, or, where those
-    are not known, from the same weights as the others. Runs that record none are not
-    checked (the caller says so)."""
+    """What is wrong with the recorded starts of runs (each loaded model's
+    `metadata["init_sha256"]`, as `unitt train` recorded it) that are to be averaged with
+    each other and with a default (`default_sha256`, the sha256 of its weights, where
+    known): each run that records its start must have started from the default's weights,
+    or, where those are not known, from the same weights as the others. Runs that record
+    none are not checked (`unchecked_note` names them)."""
     known = {run: sha for run, sha in starts.items() if sha}
     if default_sha256:
         return [f"{run} started from weights {sha[:12]}..., not the default's "
@@ -174,6 +155,15 @@ def start_problems(starts: dict[Path, str | None], default_sha256: str | None) -
         return ["the runs started from different weights: " + ", ".join(
             f"{run} from {sha[:12]}..." for run, sha in known.items())]
     return []
+
+
+def unchecked_note(starts: dict[Path, str | None], against: str) -> str | None:
+    """The line that names the runs whose start `start_problems` could not check."""
+    unchecked = [str(run) for run, sha in starts.items() if sha is None]
+    if not unchecked:
+        return None
+    return (f"note: {', '.join(unchecked)} record(s) no start (trained before runs recorded "
+            f"their --init's sha256), so not checked against {against}")
 
 
 def unique_pairs(stages: list[dict]) -> int:
@@ -341,21 +331,23 @@ def main() -> None:
                 args.continues, blend=args.blend is not None)
         except ValueError as err:
             parser.error(str(err))
-    try:
-        starts = {run: recorded_start(run) for run in runs}
-    except (OSError, ValueError) as err:
-        parser.error(str(err))
+    models = {}
+    for run in runs:
+        try:
+            models[run] = load_model(run / "checkpoint.pt")
+        except Exception as err:  # noqa: BLE001 - whatever the loader says is the message
+            parser.error(f"{run / 'checkpoint.pt'} does not load as a model: {err}")
+    starts = {run: m.metadata.get("init_sha256") for run, m in models.items()}
     if args.continues is not None:
         problems = start_problems(starts, previous.get("sha256"))
         if problems:
             parser.error("; ".join(problems) + f": export with --continues {args.continues} "
                          "only runs that started from the weights it describes (`unitt train "
                          "--init` those weights)")
-        unchecked = [str(run) for run, sha in starts.items() if sha is None]
-        if unchecked:
-            print(f"note: {', '.join(unchecked)} record(s) no start (trained before runs "
-                  f"recorded their --init's sha256), so not checked against {args.continues}")
-    model = load_model(args.run / "checkpoint.pt")
+        note = unchecked_note(starts, str(args.continues))
+        if note:
+            print(note)
+    model = models[args.run]
     summary = summarise_log(args.run)
     if starts[args.run]:
         summary["init_sha256"] = starts[args.run]
@@ -367,8 +359,7 @@ def main() -> None:
                    for x in continued_log.read_text().splitlines()]
         if args.average_with:
             try:
-                average_weights(model, [load_model(r / "checkpoint.pt")
-                                        for r in args.average_with])
+                average_weights(model, [models[r] for r in args.average_with])
             except ValueError as err:
                 parser.error(str(err))
             summary["average_of"] = [

@@ -52,8 +52,8 @@ from export_default import (  # bench/ is on sys.path when run as a script
     average_weights,
     blend_weights,
     named_twice,
-    recorded_start,
     start_problems,
+    unchecked_note,
 )
 from tune_refine import TEXTURES, pooled, predictions, sets_digest, tuning_sets
 
@@ -178,18 +178,15 @@ def main() -> None:
             parser.error(f"{weights} is a {model.config.name!r} model, not the shipped "
                          "default's preset: a stage to judge continues the default (--init)")
         loaded.append((weights, model))
-    try:
-        starts = {run: recorded_start(run) for run in runs}
-    except (OSError, ValueError) as err:
-        parser.error(str(err))
+    starts = {run: model.metadata.get("init_sha256")
+              for run, (_, model) in zip(runs, loaded, strict=True)}
     problems = start_problems(starts, file_sha256(DEFAULT_CHECKPOINT))
     if problems:
         parser.error("; ".join(problems) + ": a stage to judge continues the shipped default "
                      f"(`unitt train --init {DEFAULT_CHECKPOINT}`)")
-    unchecked = [str(run) for run, sha in starts.items() if sha is None]
-    if unchecked:
-        print(f"note: {', '.join(unchecked)} record(s) no start (trained before runs recorded "
-              "their --init's sha256), so not checked against the shipped default", flush=True)
+    note = unchecked_note(starts, "the shipped default")
+    if note:
+        print(note, flush=True)
     (stage_weights, run_model), others = loaded[0], loaded[1:]
     if args.cache_dir is not None:
         args.cache_dir.mkdir(parents=True, exist_ok=True)

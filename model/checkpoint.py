@@ -259,6 +259,7 @@ def _load_torch_checkpoint(path: Path, trust_pickle: bool) -> UniTT:
         model = UniTT(ModelConfig.from_dict(raw["model_config"]))
         load_state_strict(model, raw["model"])
         model.metadata = _metadata(model, provenance=f"training state {path} (step "
-                                   f"{raw.get('step')})", licence=PROJECT_LICENCE, path=str(path))
+                                   f"{raw.get('step')})", licence=PROJECT_LICENCE, path=str(path),
+                                   init_sha256=raw.get("init_sha256"))
         return model
     return import_croco(path, trust_pickle)

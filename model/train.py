@@ -292,12 +292,12 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
 
     torch.manual_seed(cfg.seed)  # the from-scratch init
     model = make_model(cfg).to(device).train()
-    started_from = init_sha256(cfg.init)
     optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr,
                                   betas=cfg.betas)
     scaler = torch.amp.GradScaler("cuda", enabled=cfg.precision == "fp16")
     start_step = 0
     textures = folder_digest(cfg.texture_dir) if cfg.dataset == "synthetic" else None
+    started_from = None if resume else init_sha256(cfg.init)  # resumed: the checkpoint's
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}; start without "

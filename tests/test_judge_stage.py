@@ -150,7 +150,6 @@ def test_average_with_judges_the_mean_of_the_runs_and_its_blends(tmp_path, monke
         torch.testing.assert_close(blend[k].float(), expected, rtol=0, atol=1e-3)
 
 
-
 def test_runs_that_did_not_start_from_the_shipped_default_are_refused(tmp_path, monkeypatch,
                                                                       capsys, bench) -> None:
     judge = bench("judge_stage")
