@@ -180,7 +180,7 @@ def main() -> None:
         loaded.append((weights, model))
     starts = {run: model.metadata.get("init_sha256")
               for run, (_, model) in zip(runs, loaded, strict=True)}
-    problems = start_problems(starts, file_sha256(DEFAULT_CHECKPOINT))
+    problems = start_problems(starts, default_model.metadata["sha256"])
     if problems:
         parser.error("; ".join(problems) + ": a stage to judge continues the shipped default "
                      f"(`unitt train --init {DEFAULT_CHECKPOINT}`)")
