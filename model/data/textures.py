@@ -2,15 +2,17 @@
 
 The generator's procedural textures (band-limited noise, stripes, checkers) never look
 quite like a photograph. `SyntheticConfig.texture_dir` mixes in crops of real images;
-this module builds such a folder from images that pip packages ship with a licence that
-allows shipping and training: CC0 / public-domain ones from scikit-image and two CC BY 2.0
-photographs from scikit-learn, credited in the folder's LICENSES.txt. So the default's
+this module builds such a folder from images that packages ship with a licence that allows
+shipping and training: CC0 / public-domain ones from scikit-image, two CC BY 2.0
+photographs from scikit-learn, and nine CC BY 4.0 / CC0 photographs of scenes from
+Debian's lomiri-wallpapers-16.04, credited in the folder's LICENSES.txt. So the default's
 recipe can use real image statistics and still be shipped.
 
 Kept apart from evaluation: the photographs that `evalsets.warped_photo_pairs` warps
 (astronaut, coffee, chelsea, rocket, grace_hopper) and the Middlebury Motorcycle pair
 are never used here (`tests/data/test_textures.py` checks it).
 
+    apt-get install lomiri-wallpapers-16.04                 # the Debian sources
     python -m model.data.textures model/recipes/textures    # needs extra "bench"
 """
 
@@ -28,6 +30,17 @@ from .io import atomic_write_bytes
 from .synthetic import TEXTURE_TILE as TILE  # crops are the atlas tile: no resampling there
 
 _CC_BY_2 = "CC BY 2.0 (https://creativecommons.org/licenses/by/2.0/)"
+_CC_BY_4 = "CC BY 4.0 (https://creativecommons.org/licenses/by/4.0/)"
+_LOMIRI = "lomiri-wallpapers-16.04 (Debian)"
+_LOMIRI_SOURCE = "https://gitlab.com/ubports/development/core/lomiri-wallpapers"
+
+
+def _lomiri(author: str, licence: str = _CC_BY_4) -> tuple[str, str]:
+    return _LOMIRI, f"{licence}, photograph by {author}, 2018, {_LOMIRI_SOURCE}"
+
+
+# Debian package -> the folder its images install to (`apt-get install` the package)
+DEBIAN_FOLDERS = {_LOMIRI: Path("/usr/share/backgrounds")}
 
 # file -> (the package that ships it, its licence as that package documents it). The files
 # are cropped in this order from one random stream, so a source added at the end leaves
@@ -48,7 +61,23 @@ TEXTURE_SOURCES: dict[str, tuple[str, str]] = {
     "flower.jpg": ("scikit-learn", f"{_CC_BY_2}, photograph by vultilion, "
                    "https://www.flickr.com/photos/vultilion/6056698931/ (scikit-learn's "
                    "README names danielbuechele as its author)"),
+    # photographs of scenes (rooms, tables, wood, rock, plants) at their own scale: the
+    # closest of these sources to the real images that the benchmark warps or matches
+    "Wine_by_Jakkub_Mede.jpg": _lomiri("Jakub Mede"),
+    "friends_by_Aitzol_Berasategi.jpg": _lomiri("Aitzol Berasategi"),
+    "Picture_0B_by_freespace.jpg": _lomiri('Trevor "Freespace"'),
+    "Picture_1A_by_freespace.jpg": _lomiri('Trevor "Freespace"'),
+    "life_by_Aitzol_Berasategi.jpg": _lomiri("Aitzol Berasategi"),
+    "seeding_by_Clements_Engelhardt.jpg": _lomiri("Clemens Engelhardt", "CC0 1.0"),
+    "aitzgorri_by_Aitzol_Berasategi.jpg": _lomiri("Aitzol Berasategi"),
+    "picosdeeuropa_by_Aitzol_Berasategi.jpg": _lomiri("Aitzol Berasategi"),
+    "sunset_by_Aitzol_Berasategi.jpg": _lomiri("Aitzol Berasategi"),
 }
+
+# A source whose long side is larger is first resized to this (INTER_AREA): a 3000-5000 px
+# wallpaper's crops would otherwise each hold a few leaves or a patch of wall. Every earlier
+# source is smaller (retina.jpg, 1411 px, the largest), so their crops are unchanged.
+MAX_SOURCE_SIDE = 1600
 
 
 _DRAWS_PER_CROP = 20  # draws allowed per crop asked for, in all, before an image is too small
@@ -104,7 +133,7 @@ def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
              "as that package documents it.", ""]
     for name, (package, licence) in TEXTURE_SOURCES.items():
         with Image.open(paths[name]) as opened:
-            image = np.asarray(opened.convert("RGB"))
+            image = _capped(np.asarray(opened.convert("RGB")))
         for i, crop in enumerate(_crops(image, crops_per_image, rng)):
             path = folder / f"{Path(name).stem}-{i}.jpg"
             encoded = BytesIO()
@@ -114,6 +143,17 @@ def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
         lines.append(f"- {name} ({package}): {licence}")
     atomic_write_bytes(folder / "LICENSES.txt", ("\n".join(lines) + "\n").encode())
     return written
+
+
+def _capped(image: np.ndarray) -> np.ndarray:
+    """`image`, resized so that its long side is at most MAX_SOURCE_SIDE."""
+    import cv2
+
+    h, w = image.shape[:2]
+    if max(h, w) <= MAX_SOURCE_SIDE:
+        return image
+    scale = MAX_SOURCE_SIDE / max(h, w)
+    return cv2.resize(image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
 
 
 def credits_asked(listing: str | Path) -> list[str]:
@@ -140,11 +180,12 @@ def _source_paths(source_dir: str | Path | None) -> dict[str, Path]:
         paths = {name: Path(source_dir) / name for name in TEXTURE_SOURCES}
         where = str(source_dir)
     else:
-        folders = {package: package_data_dir(package) for package, _ in TEXTURE_SOURCES.values()}
+        folders = {package: _package_folder(package) for package, _ in TEXTURE_SOURCES.values()}
         absent = sorted(package for package, folder in folders.items() if folder is None)
         if absent:
             raise ValueError(f"the texture sources ship with {' and '.join(absent)}, which "
-                             "is not installed: pip install -e '.[bench]' (or give source_dir)")
+                             f"{'is' if len(absent) == 1 else 'are'} not installed: "
+                             f"{_install_hint(absent)} (or give source_dir)")
         paths = {name: folders[package] / name for name, (package, _) in TEXTURE_SOURCES.items()}
         where = "the installed packages"
     missing = [name for name, path in paths.items() if not path.is_file()]
@@ -152,6 +193,22 @@ def _source_paths(source_dir: str | Path | None) -> dict[str, Path]:
         raise ValueError(f"{where} lack {', '.join(missing)}: give source_dir, a folder "
                          "that holds every source file")
     return paths
+
+
+def _package_folder(package: str) -> Path | None:
+    """Where `package` (a pip or a Debian one) put its images, None where it is not installed."""
+    if package in DEBIAN_FOLDERS:
+        folder = DEBIAN_FOLDERS[package]
+        return folder if folder.is_dir() else None
+    return package_data_dir(package)
+
+
+def _install_hint(packages: list[str]) -> str:
+    debian = [p.removesuffix(" (Debian)") for p in packages if p in DEBIAN_FOLDERS]
+    hints = ["pip install -e '.[bench]'"] if len(debian) < len(packages) else []
+    if debian:
+        hints.append(f"apt-get install {' '.join(debian)}")
+    return " and ".join(hints)
 
 
 def main(argv: list[str] | None = None) -> int:

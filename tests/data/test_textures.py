@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from PIL import Image
@@ -61,24 +63,69 @@ def test_missing_source_is_named(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+DEBIAN = "lomiri-wallpapers-16.04 (Debian)"
+
+
 def test_missing_package_is_named(tmp_path, monkeypatch):
     monkeypatch.setattr(textures, "package_data_dir",
                         lambda package: None if package == "scikit-learn" else tmp_path)
-    with pytest.raises(ValueError, match=r"scikit-learn, which is not installed.*\[bench\]"):
+    monkeypatch.setattr(textures, "DEBIAN_FOLDERS", {DEBIAN: tmp_path})
+    with pytest.raises(ValueError, match=r"scikit-learn, which is not installed: pip install "
+                       r"-e '\.\[bench\]' \(or give source_dir\)"):
+        write_texture_folder(tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_missing_debian_package_says_what_to_apt_get(tmp_path, monkeypatch):
+    monkeypatch.setattr(textures, "package_data_dir", lambda package: tmp_path)
+    monkeypatch.setattr(textures, "DEBIAN_FOLDERS", {DEBIAN: tmp_path / "not-installed"})
+    with pytest.raises(ValueError, match=r"16.04 \(Debian\), which is not installed: apt-get "
+                       r"install lomiri-wallpapers-16.04 \(or give"):
+        write_texture_folder(tmp_path / "out")
+    monkeypatch.setattr(textures, "package_data_dir", lambda package: None)
+    with pytest.raises(ValueError, match=r"are not installed: pip install .* and apt-get "):
         write_texture_folder(tmp_path / "out")
     assert not (tmp_path / "out").exists()
 
 
 def test_each_source_is_read_from_its_package(tmp_path, monkeypatch):
-    folders = {"scikit-image": tmp_path / "skimage", "scikit-learn": tmp_path / "sklearn"}
+    folders = {"scikit-image": tmp_path / "skimage", "scikit-learn": tmp_path / "sklearn",
+               DEBIAN: tmp_path / "backgrounds"}
+    assert set(folders) == {package for package, _ in TEXTURE_SOURCES.values()}
     for folder in folders.values():
         folder.mkdir()
     _fake_sources(tmp_path)
     for name, (package, _) in TEXTURE_SOURCES.items():
         (tmp_path / name).rename(folders[package] / name)
     monkeypatch.setattr(textures, "package_data_dir", folders.get)
+    monkeypatch.setattr(textures, "DEBIAN_FOLDERS", {DEBIAN: folders[DEBIAN]})
     written = write_texture_folder(tmp_path / "out", crops_per_image=1)
     assert [p.stem for p in written] == [f"{Path(n).stem}-0" for n in TEXTURE_SOURCES]
+
+
+def test_a_large_source_is_resized_before_it_is_cropped(tmp_path, monkeypatch):
+    """A 4000 px photograph gives the crops of its copy resized to MAX_SOURCE_SIDE, and a
+    source at or under that size is cropped as it is."""
+    rng = np.random.default_rng(3)
+    coarse = rng.integers(0, 256, (20, 30, 3), dtype=np.uint8)  # smooth: JPEG keeps it
+    small = cv2.resize(coarse, (600, 400), interpolation=cv2.INTER_CUBIC)
+    assert textures._capped(small) is small
+    big = cv2.resize(small, (4000, 2667), interpolation=cv2.INTER_CUBIC)
+    capped = textures._capped(big)
+    assert capped.shape == (1067, textures.MAX_SOURCE_SIDE, 3)
+    source = tmp_path / "src"
+    source.mkdir()
+    Image.fromarray(big).save(source / "big.png")
+    monkeypatch.setattr(textures, "TEXTURE_SOURCES", {"big.png": ("somewhere", "CC0")})
+    written = write_texture_folder(tmp_path / "out", source, crops_per_image=3)
+    expected = textures._crops(capped, 3, np.random.default_rng(0))
+    for path, crop in zip(written, expected, strict=True):
+        with Image.open(path) as image:  # JPEG: close to the crop, not equal
+            assert np.abs(np.asarray(image, dtype=np.float32) - crop).mean() < 3
+    # and not the crops of the full-size image (a window a fraction the size)
+    unscaled = textures._crops(big, 3, np.random.default_rng(0))
+    with Image.open(written[1]) as image:
+        assert np.abs(np.asarray(image, dtype=np.float32) - unscaled[1]).mean() > 10
 
 
 def test_sources_added_at_the_end_leave_earlier_crops_unchanged(tmp_path, monkeypatch):
@@ -111,7 +158,7 @@ def test_attribution_licences_name_their_author_and_source():
     for name, (_, licence) in TEXTURE_SOURCES.items():
         if licence.startswith("CC BY"):
             assert "creativecommons.org/licenses/by/" in licence, name
-            assert "photograph by " in licence and "https://www.flickr.com/" in licence, name
+            assert re.search(r"photograph by [^,]+, .*https://(?!creativecommons)", licence), name
 
 
 def test_shipped_folder_holds_only_listed_sources():
