@@ -32,17 +32,22 @@ def test_default_loads_with_its_provenance_and_licence():
 
 
 def test_default_licence_credits_the_texture_images_that_ask_for_it():
-    """A stage that trained on the recipe's texture folder as it is now (same content hash)
-    puts that folder's attribution (CC BY) entries into the weights' licence."""
+    """The weights' licence credits texture images that the recipe's folder lists as asking
+    for it (CC BY), and nothing else; where a shipped stage trained on the folder as it is
+    now (same content hash), every one of them."""
     folder = Path(__file__).resolve().parent.parent / "model" / "recipes" / "textures"
-    stages = json.loads(CARD.read_text())["stages"]
-    if not any(s.get("texture_digest") == folder_digest(str(folder)) for s in stages):
-        pytest.skip("no shipped stage trained on the texture folder as it is now")
     credits = [line.removeprefix("- ") for line in
                (folder / "LICENSES.txt").read_text().splitlines() if ": CC BY" in line]
     assert credits, "the folder's CC BY photographs should be listed"
     licence = load_model().metadata["licence"]
-    assert all(entry in licence for entry in credits), licence
+    head, _, credited = licence.partition("; its training textures include crops of images "
+                                          "that ask for credit: ")
+    assert head.startswith("MIT") and credited, licence
+    carried = [entry for entry in credits if entry in credited]
+    assert "; ".join(carried) == credited, licence  # each credit a listed entry, whole
+    stages = json.loads(CARD.read_text())["stages"]
+    if any(s.get("texture_digest") == folder_digest(str(folder)) for s in stages):
+        assert carried == credits, licence
 
 
 def test_default_gives_a_finite_disparity_of_the_right_size_on_the_sample_pair():
