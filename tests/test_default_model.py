@@ -11,7 +11,7 @@ import pytest
 from model import Predictor, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, file_sha256
 from model.data.io import read_image
-from model.data.textures import folder_digest
+from model.data.textures import credits_asked, folder_digest
 
 STATIC = Path(__file__).resolve().parent.parent / "static" / "examples"
 CARD = DEFAULT_CHECKPOINT.with_suffix(".json")
@@ -36,8 +36,7 @@ def test_default_licence_credits_the_texture_images_that_ask_for_it():
     for it (CC BY), and nothing else; where a shipped stage trained on the folder as it is
     now (same content hash), every one of them."""
     folder = Path(__file__).resolve().parent.parent / "model" / "recipes" / "textures"
-    credits = [line.removeprefix("- ") for line in
-               (folder / "LICENSES.txt").read_text().splitlines() if ": CC BY" in line]
+    credits = credits_asked(folder / "LICENSES.txt")
     assert credits, "the folder's CC BY photographs should be listed"
     licence = load_model().metadata["licence"]
     head, _, credited = licence.partition("; its training textures include crops of images "
