@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+from collections.abc import Collection
 from io import BytesIO
 from pathlib import Path
 
@@ -114,35 +115,57 @@ def _crops(image: np.ndarray, count: int, rng: np.random.Generator) -> list[np.n
 
 
 def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
-                         crops_per_image: int = 4, seed: int = 0) -> list[Path]:
+                         crops_per_image: int = 4, seed: int = 0,
+                         hold_out: Collection[str] = (),
+                         held_out_dir: str | Path | None = None) -> list[Path]:
     """Write `crops_per_image` JPEG crops of each source image into `out`, plus
     LICENSES.txt. source_dir: one folder that holds every source file (default: each from
-    the data folder of the package that ships it). Each file is written to a temporary
-    name and renamed, so an interrupted run leaves no half-written file. Returns the image
-    paths written."""
+    the data folder of the package that ships it). hold_out: source files (names as in
+    TEXTURE_SOURCES) whose crops go to `held_out_dir` instead (a tuning set of images the
+    training folder lacks; not written where held_out_dir is None). Every source is still
+    cropped from the one stream, so each crop in either folder is the full folder's. Each
+    file is written to a temporary name and renamed, so an interrupted run leaves no
+    half-written file. Returns the image paths written into `out`."""
     from PIL import Image
 
     if crops_per_image < 1:
         raise ValueError(f"crops_per_image must be >= 1, got {crops_per_image}")
+    unknown = sorted(set(hold_out) - set(TEXTURE_SOURCES))
+    if unknown:
+        raise ValueError(f"hold_out names {', '.join(unknown)}, not a texture source: name "
+                         f"files of TEXTURE_SOURCES ({', '.join(TEXTURE_SOURCES)})")
+    if len(set(hold_out)) == len(TEXTURE_SOURCES):
+        raise ValueError("hold_out names every texture source: the training folder would "
+                         "be empty")
     paths = _source_paths(source_dir)
-    folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
+    folders = {False: Path(out), True: None if held_out_dir is None else Path(held_out_dir)}
+    if folders[True] is not None and folders[True].resolve() == folders[False].resolve():
+        raise ValueError(f"held_out_dir is the training folder {out}: give another folder")
     rng = np.random.default_rng(seed)
-    written = []
-    lines = ["Crops (resized) of these images: file (the package that ships it): its licence,",
-             "as that package documents it.", ""]
+    written: dict[bool, list[Path]] = {False: [], True: []}
+    header = ["Crops (resized) of these images: file (the package that ships it): its licence,",
+              "as that package documents it.", ""]
+    lines = {False: list(header), True: list(header)}
     for name, (package, licence) in TEXTURE_SOURCES.items():
         with Image.open(paths[name]) as opened:
             image = _capped(np.asarray(opened.convert("RGB")))
-        for i, crop in enumerate(_crops(image, crops_per_image, rng)):
+        crops = _crops(image, crops_per_image, rng)  # drawn even where not written
+        held = name in hold_out
+        folder = folders[held]
+        if folder is None:
+            continue
+        folder.mkdir(parents=True, exist_ok=True)
+        for i, crop in enumerate(crops):
             path = folder / f"{Path(name).stem}-{i}.jpg"
             encoded = BytesIO()
             Image.fromarray(crop).save(encoded, format="JPEG", quality=92)
             atomic_write_bytes(path, encoded.getvalue())
-            written.append(path)
-        lines.append(f"- {name} ({package}): {licence}")
-    atomic_write_bytes(folder / "LICENSES.txt", ("\n".join(lines) + "\n").encode())
-    return written
+            written[held].append(path)
+        lines[held].append(f"- {name} ({package}): {licence}")
+    for held, folder in folders.items():
+        if folder is not None and written[held]:
+            atomic_write_bytes(folder / "LICENSES.txt", ("\n".join(lines[held]) + "\n").encode())
+    return written[False]
 
 
 def _capped(image: np.ndarray) -> np.ndarray:
@@ -217,9 +240,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--source-dir", help="one folder holding every source file "
                         "(default: the data folders of the packages that ship them)")
     parser.add_argument("--crops", type=int, default=4, help="crops per image")
+    parser.add_argument("--hold-out", nargs="+", default=[], metavar="FILE",
+                        help="source files (as listed in LICENSES.txt) to leave out of OUT")
+    parser.add_argument("--held-out-dir", help="folder for the --hold-out sources' crops "
+                        "(a tuning set: bench/judge_stage.py --texture-dir)")
     args = parser.parse_args(argv)
-    paths = write_texture_folder(args.out, args.source_dir, args.crops)
+    if args.held_out_dir and not args.hold_out:
+        parser.error("--held-out-dir needs --hold-out: name the source files to hold out")
+    try:
+        paths = write_texture_folder(args.out, args.source_dir, args.crops,
+                                     hold_out=args.hold_out, held_out_dir=args.held_out_dir)
+    except ValueError as err:
+        parser.error(str(err))
     print(f"wrote {len(paths)} textures to {args.out}")
+    if args.held_out_dir:
+        held = len(args.hold_out) * args.crops
+        print(f"wrote {held} held-out textures to {args.held_out_dir}")
     return 0
 
 

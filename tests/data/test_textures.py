@@ -170,3 +170,74 @@ def test_shipped_folder_holds_only_listed_sources():
     assert (folder / "LICENSES.txt").is_file()
     recipe = json.loads((ROOT / "model" / "recipes" / "default-stage4.json").read_text())
     assert recipe["texture_dir"] == "model/recipes/textures"
+
+
+def test_held_out_sources_keep_their_crops_and_leave_the_training_folder(tmp_path):
+    """Holding sources out moves their crops, byte for byte the full folder's, into the
+    held-out folder, each with a LICENSES.txt of its own sources; the rest stay as they were."""
+    source = tmp_path / "src"
+    source.mkdir()
+    _fake_sources(source)
+    full = write_texture_folder(tmp_path / "full", source, crops_per_image=2)
+    names = list(TEXTURE_SOURCES)
+    held = [names[2], names[-3]]  # one early: later sources' crops must not shift
+    train = write_texture_folder(tmp_path / "train", source, crops_per_image=2,
+                                 hold_out=held, held_out_dir=tmp_path / "held")
+    held_stems = {Path(name).stem for name in held}
+    assert [p.name for p in train] == [p.name for p in full
+                                       if p.stem.rsplit("-", 1)[0] not in held_stems]
+    held_files = sorted((tmp_path / "held").glob("*.jpg"))
+    assert len(held_files) == 4 and {p.stem.rsplit("-", 1)[0] for p in held_files} == held_stems
+    for path in [*train, *held_files]:
+        assert path.read_bytes() == (tmp_path / "full" / path.name).read_bytes()
+    train_licences = (tmp_path / "train" / "LICENSES.txt").read_text()
+    held_licences = (tmp_path / "held" / "LICENSES.txt").read_text()
+    for name in names:
+        assert (f"- {name} (" in held_licences) == (name in held)
+        assert (f"- {name} (" in train_licences) == (name not in held)
+    # without a held-out folder the held-out crops are not written anywhere
+    only = write_texture_folder(tmp_path / "only", source, crops_per_image=2, hold_out=held)
+    assert [p.name for p in only] == [p.name for p in train]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["full", "held", "only", "src", "train"]
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"hold_out": ["nope.png"]}, r"hold_out names nope.png, not a texture source: name files "
+                                 r"of TEXTURE_SOURCES \(brick.png, "),
+    ({"hold_out": list(TEXTURE_SOURCES)}, "names every texture source: the training folder "
+                                          "would be empty"),
+    ({"hold_out": ["brick.png"], "held_out_dir": "SAME"}, "held_out_dir is the training "
+                                                          "folder .*: give another folder"),
+])
+def test_bad_hold_out_is_named_before_anything_is_written(tmp_path, kwargs, message):
+    source = tmp_path / "src"
+    source.mkdir()
+    _fake_sources(source)
+    out = tmp_path / "out"
+    if kwargs.get("held_out_dir") == "SAME":
+        kwargs = {**kwargs, "held_out_dir": out}
+    with pytest.raises(ValueError, match=message):
+        write_texture_folder(out, source, **kwargs)
+    assert not out.exists()
+
+
+def test_cli_holds_out_sources_and_names_bad_arguments(tmp_path, capsys):
+    source = tmp_path / "src"
+    source.mkdir()
+    _fake_sources(source)
+    held = list(TEXTURE_SOURCES)[-1]
+    code = textures.main([str(tmp_path / "train"), "--source-dir", str(source), "--crops", "1",
+                          "--hold-out", held, "--held-out-dir", str(tmp_path / "held")])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert f"wrote {len(TEXTURE_SOURCES) - 1} textures to" in printed
+    assert "wrote 1 held-out textures to" in printed
+    assert [p.stem for p in (tmp_path / "held").glob("*.jpg")] == [f"{Path(held).stem}-0"]
+    with pytest.raises(SystemExit) as exit_:
+        textures.main([str(tmp_path / "x"), "--held-out-dir", str(tmp_path / "y")])
+    assert exit_.value.code == 2
+    assert "--held-out-dir needs --hold-out" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        textures.main([str(tmp_path / "x"), "--source-dir", str(source), "--hold-out", "a.png"])
+    assert "hold_out names a.png, not a texture source" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
