@@ -198,18 +198,27 @@ def folder_credits(folder: str | None) -> list[str] | None:
     folder, None where the folder has no LICENSES.txt."""
     if not folder:
         return []
-    listing = Path(folder) / "LICENSES.txt"
-    if not listing.is_file() and not listing.is_absolute():
-        listing = Path(__file__).resolve().parent.parent / listing
+    listing = _here_or_root(folder) / "LICENSES.txt"
     return credits_asked(listing) if listing.is_file() else None
+
+
+def _here_or_root(folder: str) -> Path:
+    """`folder` from here, or else (a relative one) from the repository root."""
+    path = Path(folder)
+    if path.exists() or path.is_absolute():
+        return path
+    return Path(__file__).resolve().parent.parent / path
 
 
 def licence_with_credits(stages: list[dict]) -> str:
     """The weights' licence, with the credit that their training textures ask for: each
     stage's (and each run averaged into one's) `texture_credits`, recorded at its export,
-    or else its texture folder's (`folder_credits`)."""
+    or else its texture folder's as it is now (`folder_credits`), with a warning where the
+    folder's content is not the one the stage recorded training on (`texture_digest`): it
+    may credit images the stage never saw, and miss some it did."""
     credits: list[str] = []
     looked_up: dict[str, list[str] | None] = {}
+    changed: set[str] = set()
     for stage in training_runs(stages):
         asked = stage.get("texture_credits")
         if asked is None:
@@ -219,6 +228,13 @@ def licence_with_credits(stages: list[dict]) -> str:
                 if looked_up[folder] is None:
                     print(f"warning: texture folder {folder} has no LICENSES.txt here: the "
                           "stored licence cannot credit its images; add their credit by hand")
+            recorded = stage.get("texture_digest")
+            if (looked_up[folder] and recorded and folder not in changed
+                    and recorded != folder_digest(_here_or_root(folder))):
+                changed.add(folder)
+                print(f"warning: texture folder {folder} has changed since a stage trained on "
+                      "it and that stage recorded no texture_credits: the licence credits the "
+                      "folder as it is now; record the stage's texture_credits in its summary")
             asked = looked_up[folder] or []
         credits += [entry for entry in asked if entry not in credits]
     if not credits:

@@ -49,6 +49,21 @@ def test_default_licence_credits_the_texture_images_that_ask_for_it():
         assert carried == credits, licence
 
 
+def test_each_textured_stage_records_its_credits_and_the_licence_is_their_union():
+    """Every shipped stage (and run averaged into one) that trained on a texture folder
+    records the credits its folder asked for, so that a later export need not read a
+    folder that has grown since; the weights' licence credits exactly their union."""
+    runs = [run for stage in json.loads(CARD.read_text())["stages"]
+            for run in [stage, *stage.get("average_of", [])]]
+    textured = [run for run in runs if run.get("texture_digest")]
+    assert textured and all("texture_credits" in run for run in textured)
+    union: list[str] = []
+    for run in textured:
+        union += [entry for entry in run["texture_credits"] if entry not in union]
+    licence = load_model().metadata["licence"]
+    assert union and licence.endswith("that ask for credit: " + "; ".join(union)), licence
+
+
 def test_default_gives_a_finite_disparity_of_the_right_size_on_the_sample_pair():
     left = read_image(STATIC / "pair1_left.png")
     right = read_image(STATIC / "pair1_right.png")

@@ -223,6 +223,30 @@ def test_credits_recorded_at_an_export_stand_for_a_folder_gone_since(tmp_path, c
     assert "texture_credits" not in export.summarise_log(run)  # no listing: none recorded
 
 
+def test_a_folder_changed_since_a_stage_without_recorded_credits_is_warned_of(tmp_path, capsys,
+                                                                             bench):
+    """A stage that recorded no texture_credits is credited with its folder as it is now;
+    where that folder's content is not the one the stage trained on, the export says so."""
+    export = bench("export_default")
+    from model.data.textures import folder_digest
+
+    folder = tmp_path / "textures"
+    folder.mkdir()
+    (folder / "LICENSES.txt").write_text("- china.jpg (scikit-learn): CC BY 2.0, by someone\n")
+    stage = {"config": {"texture_dir": str(folder)}, "texture_digest": folder_digest(folder)}
+    assert "by someone" in export.licence_with_credits([stage])
+    assert "has changed" not in capsys.readouterr().out  # the very folder: nothing to say
+    (folder / "new-0.jpg").write_bytes(b"a crop added since")
+    licence = export.licence_with_credits([stage, stage])
+    assert "by someone" in licence  # still credited: the safe side
+    warned = capsys.readouterr().out
+    assert warned.count(f"texture folder {folder} has changed since a stage trained") == 1
+    assert "record the stage's texture_credits" in warned
+    recorded = {**stage, "texture_credits": ["china.jpg (scikit-learn): CC BY 2.0, by someone"]}
+    assert export.licence_with_credits([recorded]) == licence
+    assert "has changed" not in capsys.readouterr().out  # recorded: the folder is not read
+
+
 def test_an_average_of_runs_ships_their_mean_and_records_every_run(tmp_path, monkeypatch,
                                                                    capsys, bench):
     export = bench("export_default")
