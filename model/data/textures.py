@@ -141,6 +141,15 @@ def write_texture_folder(out: str | Path, source_dir: str | Path | None = None,
     folders = {False: Path(out), True: None if held_out_dir is None else Path(held_out_dir)}
     if folders[True] is not None and folders[True].resolve() == folders[False].resolve():
         raise ValueError(f"held_out_dir is the training folder {out}: give another folder")
+    for held, folder in folders.items():  # crops left from an earlier build would stay there
+        stale = [] if folder is None or not folder.is_dir() else sorted(
+            f.name for name in TEXTURE_SOURCES if (name in hold_out) != held
+            for f in folder.glob(f"{Path(name).stem}-*.jpg"))
+        if stale:
+            raise ValueError(f"{folder} already holds crops of sources that "
+                             f"{'are not held out' if held else 'are held out'} "
+                             f"({', '.join(stale[:3])}{', ...' if len(stale) > 3 else ''}): "
+                             "give a new folder or delete them")
     rng = np.random.default_rng(seed)
     written: dict[bool, list[Path]] = {False: [], True: []}
     header = ["Crops (resized) of these images: file (the package that ships it): its licence,",
@@ -254,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(err))
     print(f"wrote {len(paths)} textures to {args.out}")
     if args.held_out_dir:
-        held = len(args.hold_out) * args.crops
+        held = len(set(args.hold_out)) * args.crops
         print(f"wrote {held} held-out textures to {args.held_out_dir}")
     return 0
 

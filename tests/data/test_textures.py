@@ -241,3 +241,23 @@ def test_cli_holds_out_sources_and_names_bad_arguments(tmp_path, capsys):
         textures.main([str(tmp_path / "x"), "--source-dir", str(source), "--hold-out", "a.png"])
     assert "hold_out names a.png, not a texture source" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_crops_left_in_a_folder_by_an_earlier_build_are_refused_with_a_hold_out(tmp_path):
+    """Rebuilding a full folder with sources held out would leave their old crops in it, and
+    the run would still train on them: refused, naming the files."""
+    source = tmp_path / "src"
+    source.mkdir()
+    _fake_sources(source)
+    write_texture_folder(tmp_path / "full", source, crops_per_image=1)
+    held = list(TEXTURE_SOURCES)[0]
+    before = sorted(p.name for p in (tmp_path / "full").iterdir())
+    with pytest.raises(ValueError, match=rf"full already holds crops of sources that are held "
+                       rf"out \({Path(held).stem}-0.jpg\): give a new folder or delete them"):
+        write_texture_folder(tmp_path / "full", source, crops_per_image=1, hold_out=[held])
+    assert sorted(p.name for p in (tmp_path / "full").iterdir()) == before
+    with pytest.raises(ValueError, match=r"full already holds crops of sources that are not "
+                       r"held out \(.*, \.\.\.\)"):
+        write_texture_folder(tmp_path / "train", source, crops_per_image=1, hold_out=[held],
+                             held_out_dir=tmp_path / "full")
+    assert not (tmp_path / "train").exists()
