@@ -218,6 +218,7 @@ def licence_with_credits(stages: list[dict]) -> str:
     may credit images the stage never saw, and miss some it did."""
     credits: list[str] = []
     looked_up: dict[str, list[str] | None] = {}
+    digests: dict[str, str | None] = {}  # each folder's content hash, taken once
     changed: set[str] = set()
     for stage in training_runs(stages):
         asked = stage.get("texture_credits")
@@ -228,9 +229,11 @@ def licence_with_credits(stages: list[dict]) -> str:
                 if looked_up[folder] is None:
                     print(f"warning: texture folder {folder} has no LICENSES.txt here: the "
                           "stored licence cannot credit its images; add their credit by hand")
+                elif looked_up[folder]:
+                    digests[folder] = folder_digest(_here_or_root(folder))
             recorded = stage.get("texture_digest")
             if (looked_up[folder] and recorded and folder not in changed
-                    and recorded != folder_digest(_here_or_root(folder))):
+                    and recorded != digests[folder]):
                 changed.add(folder)
                 print(f"warning: texture folder {folder} has changed since a stage trained on "
                       "it and that stage recorded no texture_credits: the licence credits the "

@@ -228,8 +228,6 @@ def test_a_folder_changed_since_a_stage_without_recorded_credits_is_warned_of(tm
     """A stage that recorded no texture_credits is credited with its folder as it is now;
     where that folder's content is not the one the stage trained on, the export says so."""
     export = bench("export_default")
-    from model.data.textures import folder_digest
-
     folder = tmp_path / "textures"
     folder.mkdir()
     (folder / "LICENSES.txt").write_text("- china.jpg (scikit-learn): CC BY 2.0, by someone\n")
