@@ -55,9 +55,14 @@ def list_checkpoints(settings: Settings) -> list[CheckpointEntry]:
         path = None if settings.checkpoint.startswith("random:") else Path(settings.checkpoint)
         entries.append(_entry(settings.checkpoint, "configured", path, settings.checkpoint))
     if settings.jobs_dir.is_dir():
+        from model.train import EMA_WEIGHTS
+
         for weights in sorted(settings.jobs_dir.glob("*/model.safetensors")):
             job_id = weights.parent.name
             entries.append(_entry(f"job:{job_id}", "job", weights, str(weights)))
+            average = weights.with_name(EMA_WEIGHTS)  # trained with ema_decay
+            if average.is_file():
+                entries.append(_entry(f"job:{job_id}:ema", "job", average, str(average)))
     if settings.checkpoints_dir.is_dir():
         for path in sorted(settings.checkpoints_dir.iterdir()):
             if path.suffix in _FILE_SUFFIXES and path.is_file():

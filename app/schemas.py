@@ -191,6 +191,13 @@ class JobRequest(BaseModel):
     crop: tuple[int, int] | None = Field(None, description="Training crop [H, W], multiples of 32.")
     lr: float | None = Field(None, gt=0.0, le=1.0)
     warmup_steps: int | None = Field(None, ge=0, le=10_000_000)
+    ema_decay: float | None = Field(
+        None,
+        ge=0.0,
+        lt=1.0,
+        description="Keep a moving average of the weights too (e.g. 0.999: about the last "
+        "1000 steps); /models then offers it as job:<id>:ema.",
+    )
     precision: Literal["fp32", "bf16", "fp16"] | None = None
     mask_mean: float | None = Field(None, ge=0.0, le=1.0)
     mask_std: float | None = Field(None, ge=0.0, le=10.0)
@@ -245,6 +252,9 @@ class JobInfo(BaseModel):
         description="Latest training metrics (epe, bad1, ...)."
     )
     validation: dict[str, Any] | None = Field(description="Latest held-out metrics, if any.")
+    validation_ema: dict[str, Any] | None = Field(
+        None, description="The same for the moving average of the weights (ema_decay), if any."
+    )
     lr: float | None
     pairs_per_s: float | None
     created_at: datetime

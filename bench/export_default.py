@@ -50,6 +50,7 @@ from model.data.io import atomic_write_bytes
 from model.data.synthetic import scene_mixture
 from model.data.textures import credits_asked, folder_digest
 from model.metrics import MetricAccumulator
+from model.train import EMA_WEIGHTS
 
 
 def held_out_epe(model, scenes: int) -> float:
@@ -72,6 +73,9 @@ def summarise_log(run: Path) -> dict:
         "train_seconds": round(seconds),
         "final_loss_mean_last_100": float(np.mean([r["loss"] for r in records[-100:]])),
         "validation": [{"step": r["step"], **r["val"]} for r in vals],
+        **({"validation_ema": [{"step": r["step"], **r["val_ema"]} for r in vals
+                               if "val_ema" in r]}
+           if any("val_ema" in r for r in vals) else {}),
         "gate_share_last_500": float(np.mean([r["gate"] for r in records[-500:]])),
         "config": cfg,
         "texture_digest": folder_digest(cfg.get("texture_dir")),
@@ -87,6 +91,8 @@ STAGE_KEYS = (
     "train_seconds",
     "final_loss_mean_last_100",
     "validation",
+    "validation_ema",
+    "moving_average",
     "gate_share_last_500",
     "config",
     "texture_digest",
@@ -303,6 +309,12 @@ def average_weights(model, others) -> None:
     model.load_state_dict(averaged)
 
 
+def moving_average(run: Path) -> dict:
+    """What a stage shipped from the run's moving average records: its decay and file."""
+    decay = json.loads((run / "config.json").read_text()).get("ema_decay", 0.0)
+    return {"decay": decay, "weights_sha256": file_sha256(run / EMA_WEIGHTS)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -327,6 +339,12 @@ def main() -> None:
         metavar="RUN",
         help="ship the mean of this run's weights and these runs' (with --blend, a share of it)",
     )
+    parser.add_argument(
+        "--ema",
+        action="store_true",
+        help=f"ship each run's moving average of its weights ({EMA_WEIGHTS}, written by "
+        "`unitt train --ema-decay`) in place of its last weights",
+    )
     args = parser.parse_args()
     if args.blend is not None and args.continues is None:
         parser.error("--blend needs --continues (the default whose weights are averaged in)")
@@ -335,8 +353,9 @@ def main() -> None:
     if args.average_with and args.continues is None:
         parser.error("--average-with needs --continues (the default the runs all continued)")
     runs = [args.run, *args.average_with]
+    weights_name = EMA_WEIGHTS if args.ema else "checkpoint.pt"
     for run in runs:
-        missing = [name for name in ("checkpoint.pt", "log.jsonl", "config.json")
+        missing = [name for name in (weights_name, "log.jsonl", "config.json")
                    if not (run / name).is_file()]
         if missing:
             parser.error(f"{run}: no {', '.join(missing)} (give the folder that `unitt "
@@ -353,9 +372,9 @@ def main() -> None:
     models = {}
     for run in runs:
         try:
-            models[run] = load_model(run / "checkpoint.pt")
+            models[run] = load_model(run / weights_name)
         except Exception as err:  # noqa: BLE001 - whatever the loader says is the message
-            parser.error(f"{run / 'checkpoint.pt'} does not load as a model: {err}")
+            parser.error(f"{run / weights_name} does not load as a model: {err}")
     starts = {run: m.metadata.get("init_sha256") for run, m in models.items()}
     if args.continues is not None:
         problems = start_problems(starts, previous.get("sha256"))
@@ -368,6 +387,8 @@ def main() -> None:
             print(note)
     model = models[args.run]
     summary = summarise_log(args.run)
+    if args.ema:
+        summary["moving_average"] = moving_average(args.run)
     if starts[args.run]:
         summary["init_sha256"] = starts[args.run]
     earlier, stage = [], 1
@@ -382,7 +403,8 @@ def main() -> None:
             except ValueError as err:
                 parser.error(str(err))
             summary["average_of"] = [
-                {**summarise_log(r), "weights_sha256": file_sha256(r / "checkpoint.pt"),
+                {**summarise_log(r), "weights_sha256": file_sha256(r / weights_name),
+                 **({"moving_average": moving_average(r)} if args.ema else {}),
                  **({"init_sha256": starts[r]} if starts[r] else {})}
                 for r in args.average_with]
         if args.blend is not None:

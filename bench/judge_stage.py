@@ -18,7 +18,7 @@ the texture folder, so it runs with the first folder only.
     python bench/judge_stage.py runs/NEW [--blend 0.1 0.2 0.3] [--alone]
                                 [--average-with RUN [RUN ...]]
                                 [--texture-dir DIR [DIR ...]] [--sets NAME ...]
-                                [--cache-dir DIR]
+                                [--ema] [--cache-dir DIR]
 
 --average-with puts in the run's place the mean of its weights and those runs' (each
 floating-point tensor, `export_default.average_weights`): for runs that started from the
@@ -34,6 +34,9 @@ alone, in its training precision), then, for each folder, a markdown table in th
 card's form (each cell: network EPE / bad@2 / bad@8, refined EPE / refined bad@2), then
 each candidate's verdict. The validation is reported, not ruled on: its scenes are of the
 kind the run trained on, not the tuning sets.
+--ema judges the moving average of the weights that a run trained with `unitt train
+--ema-decay` wrote (model-ema.safetensors) in the run's place; --alone then judges the run's
+last weights as well, so the two can be compared.
 --cache-dir keeps every candidate's predictions (`tune_refine.py --cache`), so that a rerun
 with other weights only runs the new ones.
 """
@@ -61,7 +64,7 @@ from model import UniTT, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
 from model.data.batches import BatchPlan
 from model.refine import RefineConfig
-from model.train import TrainConfig, make_batches, validate
+from model.train import EMA_WEIGHTS, TrainConfig, make_batches, validate
 
 SET_LABELS = {"synthetic": "synthetic", "cluttered": "cluttered", "sharp": "sharp",
               "textures": "texture crops"}
@@ -134,11 +137,12 @@ def table(columns: dict[str, Figures]) -> str:
     return "\n".join(lines)
 
 
-def run_weights(run: Path) -> Path | None:
+def run_weights(run: Path, ema: bool = False) -> Path | None:
     """The weights a run folder holds: the checkpoint first, as the export reads it (a
-    finished run's model.safetensors is the same weights), or None."""
-    return next((run / f for f in ("checkpoint.pt", "model.safetensors")
-                 if (run / f).is_file()), None)
+    finished run's model.safetensors is the same weights), or None. ema: the moving average
+    of the weights a finished run trained with --ema-decay wrote instead."""
+    names = (EMA_WEIGHTS,) if ema else ("checkpoint.pt", "model.safetensors")
+    return next((run / f for f in names if (run / f).is_file()), None)
 
 
 def main() -> None:
@@ -147,6 +151,9 @@ def main() -> None:
     parser.add_argument("--blend", type=float, nargs="*", default=[0.1, 0.2, 0.3],
                         help="the run's shares to judge (default: 0.1 0.2 0.3)")
     parser.add_argument("--alone", action="store_true", help="judge the run's weights too")
+    parser.add_argument("--ema", action="store_true",
+                        help=f"judge each run's moving average ({EMA_WEIGHTS}, from --ema-decay)"
+                        " in place of its last weights; with --alone, the last weights too")
     parser.add_argument("--average-with", type=Path, nargs="+", default=[], metavar="RUN",
                         help="judge the mean of the run's weights and these runs' instead")
     parser.add_argument("--texture-dir", type=Path, nargs="+", default=[TEXTURES],
@@ -166,7 +173,10 @@ def main() -> None:
     default_model = load_model(DEFAULT_CHECKPOINT)
     loaded = []
     for run in runs:
-        weights = run_weights(run)
+        weights = run_weights(run, args.ema)
+        if weights is None and args.ema:
+            parser.error(f"{run} holds no {EMA_WEIGHTS}: --ema judges the moving average "
+                         "that a finished run trained with `unitt train --ema-decay` writes")
         if weights is None:
             parser.error(f"{run} holds no checkpoint.pt or model.safetensors: give the "
                          "folder that `unitt train --out` wrote")
@@ -206,7 +216,7 @@ def main() -> None:
         folder_sets.append((folder, {k: v for k, v in sets.items() if k in wanted}))
 
     with tempfile.TemporaryDirectory() as tmp:
-        alone = "stage alone"
+        alone = "moving average alone" if args.ema else "stage alone"
         if others:
             average_weights(run_model, [model for _, model in others])
             names = ", ".join(str(run) for run in runs)
@@ -220,6 +230,8 @@ def main() -> None:
                       for i, w in enumerate(args.blend)}
         if args.alone:
             candidates = {alone: stage_weights, **candidates}
+            if args.ema and not others:
+                candidates = {"last weights alone": run_weights(args.run), **candidates}
         checkpoints = {"shipped default (fp16)": DEFAULT_CHECKPOINT, **candidates}
         verdicts: dict[str, list[str]] = {label: [] for label in candidates}
         held_out = validation(args.run, checkpoints)

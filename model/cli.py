@@ -149,7 +149,7 @@ def _load_config_file(path: str) -> dict:
 
 
 _TRAIN_FLAGS = ("preset", "init", "dataset", "data_root", "texture_dir", "scenes", "steps",
-                "batch_size", "grad_accum", "crop", "lr", "warmup_steps", "precision",
+                "batch_size", "grad_accum", "crop", "lr", "warmup_steps", "ema_decay", "precision",
                 "mask_mean", "mask_std", "mask_min", "mask_max", "disparity", "reconstruction",
                 "consistency", "gate_threshold", "seed", "device", "val_every", "ckpt_every",
                 "log_every", "threads", "out")
@@ -158,7 +158,7 @@ _TRAIN_FLAGS = ("preset", "init", "dataset", "data_root", "texture_dir", "scenes
 def cmd_train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .train import TrainConfig, train
+    from .train import EMA_WEIGHTS, TrainConfig, train
 
     values = _load_config_file(args.config) if args.config else {}
     values.update({k: getattr(args, k) for k in _TRAIN_FLAGS if getattr(args, k) is not None})
@@ -176,6 +176,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     print(f"done: {final} (load it with load_model or --checkpoint)")
+    if cfg.ema_decay:
+        print(f"      {final.with_name(EMA_WEIGHTS)}: the moving average of its weights")
     return 0
 
 
@@ -200,6 +202,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--crop", type=_crop, help="HxW, multiples of 32 (default: the preset's)")
     p.add_argument("--lr", type=float)
     p.add_argument("--warmup-steps", dest="warmup_steps", type=int)
+    p.add_argument("--ema-decay", dest="ema_decay", type=float,
+                   help="also keep a moving average of the weights, written to "
+                   "OUT/model-ema.safetensors (e.g. 0.999: about the last 1000 steps)")
     p.add_argument("--precision", choices=["fp32", "bf16", "fp16"])
     p.add_argument("--mask-mean", dest="mask_mean", type=float)
     p.add_argument("--mask-std", dest="mask_std", type=float)

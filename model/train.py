@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from .checkpoint import (
     DEFAULT_CHECKPOINT,
@@ -70,6 +71,7 @@ class TrainConfig:
     betas: tuple[float, float] = (0.9, 0.95)
     warmup_steps: int = 100
     clip_grad: float | None = 1.0
+    ema_decay: float = 0.0  # > 0: also keep an exponential moving average of the weights
     precision: str = "bf16"  # fp32 | bf16 | fp16 (CUDA only, with a grad scaler)
     mask_mean: float = 0.25
     mask_std: float = 1.0
@@ -96,6 +98,9 @@ class TrainConfig:
                              "of 32 (an even grid of 16-px tokens); e.g. --crop 192x384")
         if self.precision not in ("fp32", "bf16", "fp16"):
             raise ValueError(f"precision must be fp32, bf16 or fp16, got {self.precision!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1) (0: no average; e.g. 0.999 averages "
+                             f"about the last 1000 steps), got {self.ema_decay}")
         for name in ("steps", "batch_size", "grad_accum", "log_every", "ckpt_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -269,9 +274,25 @@ def validate(model: UniTT, batches, cfg: TrainConfig, device: torch.device) -> d
     return {k: v / cfg.val_scenes for k, v in totals.items()}
 
 
+EMA_WEIGHTS = "model-ema.safetensors"
+
+
+def make_ema(model: UniTT, decay: float) -> AveragedModel | None:
+    """An exponential moving average of `model`'s weights (and buffers), or None at decay 0.
+
+    Each step moves the average a (1 - decay) share of the way to the weights, so it spans
+    about the last 1 / (1 - decay) steps: the noise of single batches averages out where a
+    run's last weights keep it. Its first update copies the weights.
+    """
+    if not decay:
+        return None
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+
+
 # ------------------------------------------------------------------ the loop
 def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = False) -> Path:
-    """Train and return the path of the final `model.safetensors` in cfg.out.
+    """Train and return the path of the final `model.safetensors` in cfg.out (with
+    cfg.ema_decay, the moving average of the weights goes beside it, `model-ema.safetensors`).
 
     A SIGINT/SIGTERM, or an exception in a step, leaves the last checkpoint intact
     (`OUT/checkpoint.pt`, written atomically); `resume=True` continues from it exactly.
@@ -298,6 +319,7 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
     start_step = 0
     textures = folder_digest(cfg.texture_dir) if cfg.dataset == "synthetic" else None
     started_from = None if resume else init_sha256(cfg.init)  # resumed: the checkpoint's
+    ema = make_ema(model, cfg.ema_decay)
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}; start without "
@@ -314,7 +336,16 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
                              f"not {cfg.scenes}, so it would not continue its stream of "
                              "scenes: resume with the same scenes, or start a new run in "
                              "another --out")
+        if (ema is None) != (state.get("ema") is None):
+            raise ValueError(f"--resume: the run in {out_dir} began "
+                             f"{'without' if ema is not None else 'with'} an average of its "
+                             "weights, so it cannot continue "
+                             f"{'with' if ema is not None else 'without'} one: resume with "
+                             f"--ema-decay {state['config'].get('ema_decay', 0.0)}, or start a "
+                             "new run in another --out")
         model.load_state_dict(state["model"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
         optimizer.load_state_dict(state["optimizer"])
         scaler.load_state_dict(state["scaler"])
         start_step = state["step"]
@@ -339,6 +370,7 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
                                "scaler": scaler.state_dict(), "step": step,
                                "config": cfg.to_dict(), "model_config": model.config.to_dict(),
                                "texture_digest": textures, "init_sha256": started_from,
+                               "ema": None if ema is None else ema.state_dict(),
                                "rng": torch.get_rng_state()},
                               ckpt_path)
 
@@ -375,6 +407,8 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
             scaler.step(optimizer)
             scaler.update()
             optimizer.zero_grad(set_to_none=True)
+            if ema is not None:
+                ema.update_parameters(model)
             step += 1
 
             elapsed = time.perf_counter() - tic
@@ -383,6 +417,8 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
             if (cfg.val_every and step % cfg.val_every == 0 or step == cfg.steps) and \
                     isinstance(batches, SyntheticBatches):
                 record["val"] = validate(model, batches, cfg, device)
+                if ema is not None:
+                    record["val_ema"] = validate(ema.module, batches, cfg, device)
             if log is not None and (step % cfg.log_every == 0 or "val" in record):
                 log.write(record)
             if on_progress is not None and ddp.main:
@@ -395,10 +431,15 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
 
     final = out_dir / "model.safetensors"
     if ddp.main:
-        save_checkpoint(model, final, provenance=(
-            f"unitt train: preset {cfg.preset}, dataset {cfg.dataset}, {cfg.steps} steps x "
-            f"{plan.batch_size * ddp.world_size} pairs, seed {cfg.seed}"),
-            licence=PROJECT_LICENCE, train_config=cfg.to_dict(), init_sha256=started_from)
+        provenance = (f"unitt train: preset {cfg.preset}, dataset {cfg.dataset}, {cfg.steps} "
+                      f"steps x {plan.batch_size * ddp.world_size} pairs, seed {cfg.seed}")
+        save_checkpoint(model, final, provenance=provenance, licence=PROJECT_LICENCE,
+                        train_config=cfg.to_dict(), init_sha256=started_from)
+        if ema is not None:
+            save_checkpoint(ema.module, out_dir / EMA_WEIGHTS,
+                            provenance=f"{provenance}; moving average, decay {cfg.ema_decay}",
+                            licence=PROJECT_LICENCE, train_config=cfg.to_dict(),
+                            init_sha256=started_from)
     if ddp.world_size > 1:
         dist.barrier()
     return final

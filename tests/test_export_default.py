@@ -310,3 +310,47 @@ def test_an_average_of_runs_ships_their_mean_and_records_every_run(tmp_path, mon
             torch.testing.assert_close(v.float(), expected, rtol=0, atol=2e-3)
     logged = [json.loads(x) for x in export.LOG_SUMMARY.read_text().splitlines()]
     assert {r.get("averaged", 0) for r in logged if r["stage"] == 2} == {0, 1}
+
+
+def test_ema_ships_the_moving_average_and_records_its_decay_and_validation(tmp_path,
+                                                                           monkeypatch,
+                                                                           capsys, bench):
+    export = bench("export_default")
+    from model.checkpoint import PROJECT_LICENCE, file_sha256, save_checkpoint
+    from model.train import EMA_WEIGHTS, TrainConfig, train
+
+    torch.manual_seed(4)
+    start = save_checkpoint(load_model("random:tiny"), tmp_path / "prev.safetensors",
+                            provenance="test", licence=PROJECT_LICENCE, dtype=torch.float16)
+    (tmp_path / "prev_log_summary.jsonl").write_text(json.dumps({"step": 50, "loss": 1.0}))
+    (tmp_path / "prev.json").write_text(json.dumps(
+        {"steps": 50, "pairs_seen": 400, "train_seconds": 10, "validation": [],
+         "config": {"seed": 0}, "sha256": file_sha256(start)}))
+    out = tmp_path / "out" / "default.safetensors"
+    monkeypatch.setattr(export, "DEFAULT_CHECKPOINT", out)
+    monkeypatch.setattr(export, "LOG_SUMMARY", out.with_name("default_log_summary.jsonl"))
+    cfg = dict(preset="tiny", init=str(start), steps=3, batch_size=2, crop=(64, 128),
+               warmup_steps=1, lr=0.05, precision="fp32", val_scenes=1, seed=6)
+    plain, averaged = tmp_path / "plain", tmp_path / "averaged"
+    train(TrainConfig(out=str(plain), **cfg))
+    train(TrainConfig(out=str(averaged), ema_decay=0.5, **cfg))
+    argv = ["export_default.py", "--continues", str(tmp_path / "prev.json"), "--scenes", "1",
+            "--ema"]
+    monkeypatch.setattr(sys, "argv", [argv[0], str(plain), *argv[1:]])
+    with pytest.raises(SystemExit):  # trained without an average: nothing to ship
+        export.main()
+    assert f"no {EMA_WEIGHTS}" in capsys.readouterr().err and not out.exists()
+
+    monkeypatch.setattr(sys, "argv", [argv[0], str(averaged), *argv[1:]])
+    export.main()
+    stage = json.loads(out.with_suffix(".json").read_text())["stages"][-1]
+    assert stage["moving_average"] == {"decay": 0.5,
+                                       "weights_sha256": file_sha256(averaged / EMA_WEIGHTS)}
+    assert stage["validation_ema"][-1]["step"] == 3 and "epe" in stage["validation_ema"][-1]
+    shipped, average = load_model(out).state_dict(), load_model(averaged / EMA_WEIGHTS)
+    last = load_model(averaged / "checkpoint.pt").state_dict()
+    floats = [k for k, v in shipped.items() if v.is_floating_point()]
+    assert any(not torch.allclose(average.state_dict()[k], last[k], atol=1e-3) for k in floats)
+    for k in floats:
+        torch.testing.assert_close(shipped[k].float(), average.state_dict()[k], rtol=0,
+                                   atol=2e-3)

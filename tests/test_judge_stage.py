@@ -150,6 +150,45 @@ def test_average_with_judges_the_mean_of_the_runs_and_its_blends(tmp_path, monke
         torch.testing.assert_close(blend[k].float(), expected, rtol=0, atol=1e-3)
 
 
+def test_ema_judges_the_moving_average_and_alone_the_last_weights_too(tmp_path, monkeypatch,
+                                                                      capsys, bench) -> None:
+    judge = bench("judge_stage")
+    torch.manual_seed(3)
+    last, average = load_model("random:tiny"), load_model("random:tiny")
+    run = tmp_path / "run"
+    save_checkpoint(last, run / "model.safetensors", provenance="test", licence=PROJECT_LICENCE)
+    monkeypatch.setattr(sys, "argv", ["judge_stage.py", str(run), "--ema", "--alone"])
+    with pytest.raises(SystemExit):  # no average written: the run trained without one
+        judge.main()
+    assert "holds no model-ema.safetensors: --ema judges the moving average" in \
+        capsys.readouterr().err
+    save_checkpoint(average, run / "model-ema.safetensors", provenance="test",
+                    licence=PROJECT_LICENCE)
+    judged = {}
+
+    def fake_figures(sets, checkpoint, cache):
+        judged[len(judged)] = load_model(checkpoint).state_dict()
+        return {name: _figures() for name in sets}
+
+    monkeypatch.setattr(judge, "tuning_sets", lambda folder: {"textures": []})
+    monkeypatch.setattr(judge, "sets_digest", lambda sets: "0" * 64)
+    monkeypatch.setattr(judge, "figures", fake_figures)
+    monkeypatch.setattr(judge, "validation", lambda run, checkpoints: "not in this test")
+    monkeypatch.setattr(sys, "argv", ["judge_stage.py", str(run), "--ema", "--alone",
+                                      "--blend", "0.5"])
+    judge.main()
+    out = capsys.readouterr().out
+    for label in ("last weights alone", "moving average alone", "blend 0.5 (fp16)"):
+        assert f"{label}: passes" in out
+    default, judged_last, judged_average, blend = judged.values()
+    for k, v in average.state_dict().items():
+        if v.is_floating_point():
+            torch.testing.assert_close(judged_last[k], last.state_dict()[k])
+            torch.testing.assert_close(judged_average[k], v)
+            expected = (0.5 * default[k].float() + 0.5 * v).half().float()
+            torch.testing.assert_close(blend[k].float(), expected, rtol=0, atol=1e-3)
+
+
 def test_runs_that_did_not_start_from_the_shipped_default_are_refused(tmp_path, monkeypatch,
                                                                       capsys, bench) -> None:
     judge = bench("judge_stage")

@@ -15,7 +15,7 @@ import torch
 
 from model import load_model
 from model.cli import main as cli_main
-from model.train import TrainConfig, get_lr, param_groups, train
+from model.train import EMA_WEIGHTS, TrainConfig, get_lr, param_groups, train
 
 FAST = dict(preset="tiny", steps=6, batch_size=2, crop=(64, 128), warmup_steps=2,
             ckpt_every=3, precision="fp32", val_scenes=2)
@@ -133,6 +133,8 @@ def test_no_weight_decay_on_biases_and_norms():
     (dict(dataset="kitti2015"), "--data-root"),
     (dict(precision="int8"), "precision"),
     (dict(mask_min=0.6, mask_max=0.5), "r_min"),
+    (dict(ema_decay=1.0), r"ema_decay must be in \[0, 1\)"),
+    (dict(ema_decay=-0.1), r"ema_decay must be in \[0, 1\)"),
 ])
 def test_bad_configs_say_what_to_fix(change, message):
     with pytest.raises(ValueError, match=message):
@@ -209,6 +211,65 @@ def test_resume_refuses_other_scene_settings(tmp_path):
     train(TrainConfig(**cfg), resume=True)
     assert [r["step"] for r in read_log(run)] == [1, 2, 3, 4, 5, 6]
     assert json.loads((run / "config.json").read_text())["scenes"]["max_layers"] == 14
+
+
+def test_the_moving_average_follows_the_weights_step_by_step(tmp_path):
+    """model-ema.safetensors is avg_1 = w_1, avg_k = d avg_(k-1) + (1 - d) w_k over the
+    weights w_k after each step, read from the checkpoint each step writes."""
+    run, decay = tmp_path / "run", 0.6
+    seen = []
+
+    def read_last_step(record):  # called before step k's checkpoint: it holds step k - 1
+        if record["step"] > 1:
+            seen.append(torch.load(run / "checkpoint.pt", weights_only=True)["model"])
+
+    final = train(TrainConfig(out=str(run), ema_decay=decay, **{**FAST, "ckpt_every": 1}),
+                  read_last_step)
+    weights = [*seen, load_model(final).state_dict()]
+    assert len(weights) == FAST["steps"]
+    expected = {k: v.clone() for k, v in weights[0].items()}
+    for w in weights[1:]:
+        for k in expected:
+            if expected[k].is_floating_point():
+                expected[k] = decay * expected[k] + (1 - decay) * w[k]
+    average = load_model(run / EMA_WEIGHTS).state_dict()
+    assert average.keys() == expected.keys()
+    for k in expected:
+        torch.testing.assert_close(average[k], expected[k], rtol=1e-5, atol=1e-6)
+    moved = [k for k in expected if not torch.equal(average[k], weights[-1][k])]
+    assert moved, "the average is just the last weights"
+    last = read_log(run)[-1]
+    assert math.isfinite(last["val_ema"]["epe"]) and last["val_ema"] != last["val"]
+
+
+def test_a_resumed_run_continues_its_moving_average_exactly(tmp_path):
+    cfg = dict(FAST, ema_decay=0.7)
+    train(TrainConfig(out=str(tmp_path / "a"), **cfg))
+
+    def crash_at_step_4(record):
+        if record["step"] == 4:
+            raise RuntimeError("crash")
+
+    with pytest.raises(RuntimeError):
+        train(TrainConfig(out=str(tmp_path / "b"), **cfg), crash_at_step_4)
+    train(TrainConfig(out=str(tmp_path / "b"), **cfg), resume=True)
+    a, b = (load_model(tmp_path / r / EMA_WEIGHTS).state_dict() for r in "ab")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("began, resumed, message", [
+    (0.0, 0.9, "began without an average of its weights"),
+    (0.9, 0.0, "began with an average of its weights.*--ema-decay 0.9"),
+])
+def test_resume_refuses_to_start_or_drop_the_moving_average(tmp_path, began, resumed, message):
+    run = tmp_path / "run"
+    train(TrainConfig(out=str(run), ema_decay=began, **{**FAST, "steps": 3}))
+    kept = {name: (run / name).read_bytes() for name in ("checkpoint.pt", "config.json",
+                                                          "log.jsonl")}
+    with pytest.raises(ValueError, match=message):
+        train(TrainConfig(out=str(run), ema_decay=resumed, **FAST), resume=True)
+    assert {name: (run / name).read_bytes() for name in kept} == kept  # nothing rewritten
 
 
 def test_unknown_config_fields_are_listed():

@@ -1,7 +1,8 @@
 """A stand-in for `python -m model.cli train` that follows its protocol, fast and torch-free.
 
 Writes OUT/log.jsonl (one line per step), OUT/checkpoint.pt, and at the end copies
-$FAKE_TRAINER_WEIGHTS to OUT/model.safetensors. SIGTERM: checkpoint, exit 130.
+$FAKE_TRAINER_WEIGHTS to OUT/model.safetensors (and
+OUT/model-ema.safetensors with ema_decay). SIGTERM: checkpoint, exit 130.
 `--mode fail` exits 1 with a message; `--step-s` sets the time per step.
 """
 
@@ -56,6 +57,11 @@ with (out / "log.jsonl").open("a") as log:
                     "epe": 3.0,
                     "lr": 1e-4,
                     "pairs_per_s": 10.0,
+                    **(
+                        {"val": {"epe": 2.0}, "val_ema": {"epe": 1.5}}
+                        if step == steps and config.get("ema_decay")
+                        else {}
+                    ),
                 }
             )
             + "\n"
@@ -63,4 +69,6 @@ with (out / "log.jsonl").open("a") as log:
         log.flush()
         (out / "checkpoint.pt").write_text(json.dumps({"step": step}))
 shutil.copy(os.environ["FAKE_TRAINER_WEIGHTS"], out / "model.safetensors")
+if config.get("ema_decay"):
+    shutil.copy(os.environ["FAKE_TRAINER_WEIGHTS"], out / "model-ema.safetensors")
 print("done")

@@ -55,6 +55,26 @@ def test_job_runs_to_success_and_activates(job_app):
         assert client.get("/readyz").json()["model"] == f"job:{job_id}"
 
 
+def test_a_job_with_a_moving_average_offers_it_as_a_model(job_app):
+    with job_app() as client:
+        wait_ready(client)
+        plain = _submit(client)
+        averaged = _submit(client, ema_decay=0.99)
+        _state(client, plain, "succeeded")
+        info = _state(client, averaged, "succeeded")
+        assert info["config"]["ema_decay"] == 0.99
+        assert info["validation"] == {"epe": 2.0} and info["validation_ema"] == {"epe": 1.5}
+        assert _job(client, plain)["validation_ema"] is None
+        ids = [c["id"] for c in client.get("/models").json()["checkpoints"]]
+        assert f"job:{averaged}:ema" in ids and f"job:{averaged}" in ids
+        assert f"job:{plain}:ema" not in ids
+        r = client.post("/models/active", json={"model": f"job:{averaged}:ema"}, headers=AUTH)
+        assert r.status_code == 200, r.text
+        assert client.get("/readyz").json()["model"] == f"job:{averaged}:ema"
+        r = client.post("/jobs", json={**QUICK, "ema_decay": 1.0}, headers=AUTH)
+        assert r.status_code == 422 and "ema_decay" in r.text
+
+
 def test_progress_rises_and_cancel(job_app):
     with job_app(train_command=SLOW_TRAINER) as client:
         job_id = _submit(client, steps=1000)
