@@ -347,7 +347,7 @@ def describe(manager: JobManager, job: JobRecord) -> JobInfo:
         losses=losses,
         metrics=metrics,
         validation=validation,
-        validation_ema=entry.get("val_ema") if isinstance(entry.get("val_ema"), dict) else None,
+        validation_ema=val_ema if isinstance(val_ema := entry.get("val_ema"), dict) else None,
         lr=entry.get("lr"),
         pairs_per_s=entry.get("pairs_per_s"),
         created_at=job.created_at,

@@ -64,6 +64,7 @@ def held_out_epe(model, scenes: int) -> float:
 def summarise_log(run: Path) -> dict:
     records = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     vals = [r for r in records if "val" in r]
+    vals_ema = [{"step": r["step"], **r["val_ema"]} for r in vals if "val_ema" in r]
     cfg = json.loads((run / "config.json").read_text())
     credits = folder_credits(cfg.get("texture_dir"))  # as the folder is at the export
     seconds = sum(cfg["batch_size"] * cfg.get("grad_accum", 1) / r["pairs_per_s"] for r in records)
@@ -73,9 +74,7 @@ def summarise_log(run: Path) -> dict:
         "train_seconds": round(seconds),
         "final_loss_mean_last_100": float(np.mean([r["loss"] for r in records[-100:]])),
         "validation": [{"step": r["step"], **r["val"]} for r in vals],
-        **({"validation_ema": [{"step": r["step"], **r["val_ema"]} for r in vals
-                               if "val_ema" in r]}
-           if any("val_ema" in r for r in vals) else {}),
+        **({"validation_ema": vals_ema} if vals_ema else {}),
         "gate_share_last_500": float(np.mean([r["gate"] for r in records[-500:]])),
         "config": cfg,
         "texture_digest": folder_digest(cfg.get("texture_dir")),
@@ -403,8 +402,9 @@ def main() -> None:
             except ValueError as err:
                 parser.error(str(err))
             summary["average_of"] = [
-                {**summarise_log(r), "weights_sha256": file_sha256(r / weights_name),
-                 **({"moving_average": moving_average(r)} if args.ema else {}),
+                {**summarise_log(r),
+                 **({"moving_average": moving_average(r)} if args.ema
+                    else {"weights_sha256": file_sha256(r / "checkpoint.pt")}),
                  **({"init_sha256": starts[r]} if starts[r] else {})}
                 for r in args.average_with]
         if args.blend is not None:

@@ -336,13 +336,14 @@ def train(cfg: TrainConfig, on_progress: Progress | None = None, resume: bool = 
                              f"not {cfg.scenes}, so it would not continue its stream of "
                              "scenes: resume with the same scenes, or start a new run in "
                              "another --out")
-        if (ema is None) != (state.get("ema") is None):
+        averaged = state.get("ema") is not None
+        if averaged != (ema is not None):
+            again = (f"--ema-decay {state['config']['ema_decay']}" if averaged
+                     else "no --ema-decay")
             raise ValueError(f"--resume: the run in {out_dir} began "
-                             f"{'without' if ema is not None else 'with'} an average of its "
-                             "weights, so it cannot continue "
-                             f"{'with' if ema is not None else 'without'} one: resume with "
-                             f"--ema-decay {state['config'].get('ema_decay', 0.0)}, or start a "
-                             "new run in another --out")
+                             f"{'with' if averaged else 'without'} an average of its weights "
+                             f"and cannot continue {'without' if averaged else 'with'} one: "
+                             f"resume with {again}, or start a new run in another --out")
         model.load_state_dict(state["model"])
         if ema is not None:
             ema.load_state_dict(state["ema"])

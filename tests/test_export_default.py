@@ -25,6 +25,28 @@ def _run(tmp_path: Path, steps: int, batch: int) -> Path:
     return run
 
 
+def _previous_default(tmp_path: Path) -> Path:
+    """tmp_path/prev.json and its files: a one-stage default (random tiny weights, fp16)
+    that runs continue with --init and export with --continues."""
+    from model.checkpoint import PROJECT_LICENCE, file_sha256, save_checkpoint
+
+    start = save_checkpoint(load_model("random:tiny"), tmp_path / "prev.safetensors",
+                            provenance="test", licence=PROJECT_LICENCE, dtype=torch.float16)
+    (tmp_path / "prev_log_summary.jsonl").write_text(json.dumps({"step": 50, "loss": 1.0}))
+    (tmp_path / "prev.json").write_text(json.dumps(
+        {"steps": 50, "pairs_seen": 400, "train_seconds": 10, "validation": [],
+         "config": {"seed": 0}, "sha256": file_sha256(start)}))
+    return start
+
+
+def _export_to(tmp_path: Path, export, monkeypatch) -> Path:
+    """Point the export's default checkpoint and log summary into tmp_path/out."""
+    out = tmp_path / "out" / "default.safetensors"
+    monkeypatch.setattr(export, "DEFAULT_CHECKPOINT", out)
+    monkeypatch.setattr(export, "LOG_SUMMARY", out.with_name("default_log_summary.jsonl"))
+    return out
+
+
 def test_a_continued_run_sums_steps_pairs_and_time_over_its_stages(tmp_path, bench):
     export = bench("export_default")
     first = export.summarise_log(_run(tmp_path, 100, batch=8))
@@ -248,16 +270,11 @@ def test_a_folder_changed_since_a_stage_without_recorded_credits_is_warned_of(tm
 def test_an_average_of_runs_ships_their_mean_and_records_every_run(tmp_path, monkeypatch,
                                                                    capsys, bench):
     export = bench("export_default")
-    from model.checkpoint import PROJECT_LICENCE, file_sha256, save_checkpoint
+    from model.checkpoint import file_sha256
     from model.train import TrainConfig, train
 
     torch.manual_seed(3)
-    start = save_checkpoint(load_model("random:tiny"), tmp_path / "prev.safetensors",
-                            provenance="test", licence=PROJECT_LICENCE, dtype=torch.float16)
-    (tmp_path / "prev_log_summary.jsonl").write_text(json.dumps({"step": 50, "loss": 1.0}))
-    (tmp_path / "prev.json").write_text(json.dumps(
-        {"steps": 50, "pairs_seen": 400, "train_seconds": 10, "validation": [],
-         "config": {"seed": 0}, "sha256": file_sha256(start)}))
+    start = _previous_default(tmp_path)
     runs = []
     for seed in (4, 5):
         run = tmp_path / f"run{seed}"
@@ -265,9 +282,7 @@ def test_an_average_of_runs_ships_their_mean_and_records_every_run(tmp_path, mon
                           crop=(64, 128), warmup_steps=1, lr=0.05, precision="fp32",
                           val_scenes=1, seed=seed))
         runs.append(run)
-    out = tmp_path / "out" / "default.safetensors"
-    monkeypatch.setattr(export, "DEFAULT_CHECKPOINT", out)
-    monkeypatch.setattr(export, "LOG_SUMMARY", out.with_name("default_log_summary.jsonl"))
+    out = _export_to(tmp_path, export, monkeypatch)
     argv = ["export_default.py", str(runs[0]), "--continues", str(tmp_path / "prev.json"),
             "--scenes", "1"]
 
@@ -316,19 +331,12 @@ def test_ema_ships_the_moving_average_and_records_its_decay_and_validation(tmp_p
                                                                            monkeypatch,
                                                                            capsys, bench):
     export = bench("export_default")
-    from model.checkpoint import PROJECT_LICENCE, file_sha256, save_checkpoint
+    from model.checkpoint import file_sha256
     from model.train import EMA_WEIGHTS, TrainConfig, train
 
     torch.manual_seed(4)
-    start = save_checkpoint(load_model("random:tiny"), tmp_path / "prev.safetensors",
-                            provenance="test", licence=PROJECT_LICENCE, dtype=torch.float16)
-    (tmp_path / "prev_log_summary.jsonl").write_text(json.dumps({"step": 50, "loss": 1.0}))
-    (tmp_path / "prev.json").write_text(json.dumps(
-        {"steps": 50, "pairs_seen": 400, "train_seconds": 10, "validation": [],
-         "config": {"seed": 0}, "sha256": file_sha256(start)}))
-    out = tmp_path / "out" / "default.safetensors"
-    monkeypatch.setattr(export, "DEFAULT_CHECKPOINT", out)
-    monkeypatch.setattr(export, "LOG_SUMMARY", out.with_name("default_log_summary.jsonl"))
+    start = _previous_default(tmp_path)
+    out = _export_to(tmp_path, export, monkeypatch)
     cfg = dict(preset="tiny", init=str(start), steps=3, batch_size=2, crop=(64, 128),
                warmup_steps=1, lr=0.05, precision="fp32", val_scenes=1, seed=6)
     plain, averaged = tmp_path / "plain", tmp_path / "averaged"
