@@ -404,7 +404,7 @@ def main() -> None:
             summary["average_of"] = [
                 {**summarise_log(r),
                  **({"moving_average": moving_average(r)} if args.ema
-                    else {"weights_sha256": file_sha256(r / "checkpoint.pt")}),
+                    else {"weights_sha256": file_sha256(r / weights_name)}),
                  **({"init_sha256": starts[r]} if starts[r] else {})}
                 for r in args.average_with]
         if args.blend is not None:
