@@ -12,8 +12,10 @@ the shipped default figure by figure, as printed (EPE to 0.001 px, shares to 0.0
     settings) or network bad@8 is higher than the default's.
 
 A gain elsewhere does not buy a loss anywhere, and the decision is made here, before the
-benchmark (`bench/default_model.py`) runs on anything. The synthetic set does not depend on
-the texture folder, so it runs with the first folder only.
+benchmark (`bench/default_model.py`) runs on anything. Each rise a verdict names also says
+how large it is before rounding (a default just under a rounding boundary turns a rise of
+0.0001 px into one of 0.001); the rule itself reads the printed figures. The synthetic set
+does not depend on the texture folder, so it runs with the first folder only.
 
     python bench/judge_stage.py runs/NEW [--blend 0.1 0.2 0.3] [--alone]
                                 [--average-with RUN [RUN ...]]
@@ -72,6 +74,7 @@ SET_LABELS = {"synthetic": "synthetic", "cluttered": "cluttered", "sharp": "shar
 RULE = (("epe", "network EPE"), ("refined_epe", "refined EPE"), ("bad8", "network bad@8"))
 
 Figures = dict[str, dict[str, float]]  # set name -> figure -> value, rounded as printed
+EXACT = "_exact"  # suffix of a figure's unrounded value (figures() keeps both)
 
 
 def blend_file(run: UniTT, default: UniTT, weight: float, out: Path) -> Path:
@@ -84,15 +87,18 @@ def blend_file(run: UniTT, default: UniTT, weight: float, out: Path) -> Path:
 
 
 def figures(sets: dict, checkpoint: Path, cache: Path | None) -> Figures:
-    """Pooled network and refined figures of `checkpoint` on every set, rounded as printed."""
+    """Pooled network and refined figures of `checkpoint` on every set, rounded as printed,
+    with the rule's figures unrounded beside them (key + EXACT)."""
     preds = predictions(sets, str(checkpoint), "fp32", cache)
     out = {}
     for name, pairs in sets.items():
         net = pooled(pairs, preds[name], None).aggregate("pixel")
         ref = pooled(pairs, preds[name], RefineConfig()).aggregate("pixel")
+        exact = {"epe": net["epe"], "bad8": net["bad8"], "refined_epe": ref["epe"]}
         out[name] = {"epe": round(net["epe"], 3), "bad2": round(net["bad2"], 2),
                      "bad8": round(net["bad8"], 2), "refined_epe": round(ref["epe"], 3),
-                     "refined_bad2": round(ref["bad2"], 2)}
+                     "refined_bad2": round(ref["bad2"], 2),
+                     **{key + EXACT: float(value) for key, value in exact.items()}}
     return out
 
 
@@ -116,12 +122,18 @@ def validation(run: Path, checkpoints: dict[str, Path]) -> dict[str, dict[str, f
 
 
 def violations(default: Figures, candidate: Figures) -> list[str]:
-    """Each figure of the rule that `candidate` raises above `default`, as 'set: what a -> b'."""
+    """Each figure of the rule that `candidate` raises above `default`, compared as printed,
+    as 'set: what a -> b', with the rise before rounding where both hold it ('(+d
+    unrounded)')."""
     found = []
     for name, base in default.items():
         for key, what in RULE:
-            if candidate[name][key] > base[key]:
-                found.append(f"{name}: {what} {base[key]:g} -> {candidate[name][key]:g}")
+            ours = candidate[name]
+            if ours[key] > base[key]:
+                rise = f"{base[key]:g} -> {ours[key]:g}"
+                if key + EXACT in base and key + EXACT in ours:
+                    rise += f" (+{ours[key + EXACT] - base[key + EXACT]:.5f} unrounded)"
+                found.append(f"{name}: {what} {rise}")
     return found
 
 

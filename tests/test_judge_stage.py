@@ -11,6 +11,7 @@ from safetensors import safe_open
 
 from model import load_model
 from model.checkpoint import PROJECT_LICENCE, file_sha256, save_checkpoint
+from model.data.evalsets import synthetic_pairs
 from model.train import TrainConfig, train
 
 
@@ -32,6 +33,35 @@ def test_a_rise_anywhere_fails_however_much_is_gained_elsewhere(bench) -> None:
     bad2 = {"synthetic": _figures(2.0, 1.5, bad2=7.0, refined_bad2=6.0),
             "sharp": _figures(1.0, 0.689)}
     assert judge.violations(default, bad2) == []
+
+
+def test_a_rise_says_how_large_it_is_before_rounding_but_the_rule_reads_the_printed_figure(
+        bench) -> None:
+    judge = bench("judge_stage")
+    default = {"textures": {**_figures(0.293, 0.066), "epe_exact": 0.29342,
+                            "bad8_exact": 0.0, "refined_epe_exact": 0.06645}}
+    # 0.06645 -> 0.06659 crosses the rounding boundary: a rise as printed, 0.00014 in fact
+    crossed = {"textures": {**_figures(0.293, 0.067), "epe_exact": 0.29256,
+                            "bad8_exact": 0.0, "refined_epe_exact": 0.06659}}
+    assert judge.violations(default, crossed) == [
+        "textures: refined EPE 0.066 -> 0.067 (+0.00014 unrounded)"]
+    # a larger rise that stays under the boundary is level as printed, so it passes
+    level = {"textures": {**_figures(0.293, 0.066), "epe_exact": 0.2934,
+                          "bad8_exact": 0.0, "refined_epe_exact": 0.06649}}
+    assert judge.violations(default, level) == []
+
+
+def test_figures_keep_the_rules_figures_unrounded_beside_the_printed_ones(tmp_path,
+                                                                          bench) -> None:
+    judge = bench("judge_stage")
+    torch.manual_seed(0)
+    weights = save_checkpoint(load_model("random:tiny"), tmp_path / "w.safetensors",
+                              provenance="test", licence=PROJECT_LICENCE)
+    found = judge.figures({"synthetic": synthetic_pairs(2, 64, 128)}, weights, None)
+    row = found["synthetic"]
+    for key, places in (("epe", 3), ("bad8", 2), ("refined_epe", 3)):
+        assert round(row[key + judge.EXACT], places) == row[key]
+    assert row["epe"] > 0 and row["refined_epe"] > 0
 
 
 def test_the_table_has_a_row_per_set_and_the_cards_cells(bench) -> None:
