@@ -45,7 +45,7 @@ def test_a_rise_says_how_large_it_is_before_rounding_but_the_rule_reads_the_prin
                             "bad8_exact": 0.0, "refined_epe_exact": 0.06659}}
     assert judge.violations(default, crossed) == [
         "textures: refined EPE 0.066 -> 0.067 (+0.00014 unrounded)"]
-    # a larger rise that stays under the boundary is level as printed, so it passes
+    # a rise that stays under the boundary (0.00004) is level as printed, so it passes
     level = {"textures": {**_figures(0.293, 0.066), "epe_exact": 0.2934,
                           "bad8_exact": 0.0, "refined_epe_exact": 0.06649}}
     assert judge.violations(default, level) == []
