@@ -94,11 +94,11 @@ def figures(sets: dict, checkpoint: Path, cache: Path | None) -> Figures:
     for name, pairs in sets.items():
         net = pooled(pairs, preds[name], None).aggregate("pixel")
         ref = pooled(pairs, preds[name], RefineConfig()).aggregate("pixel")
-        exact = {"epe": net["epe"], "bad8": net["bad8"], "refined_epe": ref["epe"]}
-        out[name] = {"epe": round(net["epe"], 3), "bad2": round(net["bad2"], 2),
-                     "bad8": round(net["bad8"], 2), "refined_epe": round(ref["epe"], 3),
-                     "refined_bad2": round(ref["bad2"], 2),
-                     **{key + EXACT: float(value) for key, value in exact.items()}}
+        values = {"epe": net["epe"], "bad2": net["bad2"], "bad8": net["bad8"],
+                  "refined_epe": ref["epe"], "refined_bad2": ref["bad2"]}
+        out[name] = {key: round(value, 3 if key.endswith("epe") else 2)
+                     for key, value in values.items()}
+        out[name].update((key + EXACT, float(values[key])) for key, _ in RULE)
     return out
 
 
