@@ -3,10 +3,12 @@
 A stage continues the shipped default (`--init model/weights/default.safetensors`) and can
 ship alone or averaged with it (`bench/export_default.py RUN --continues
 model/weights/default.json --blend W`). This script judges each candidate as the file that
-would ship: for each --blend W, (1 - W) * the default + W * the run, stored in fp16 as the
-export stores it; with --alone, the run's own weights too. Each runs on the tuning sets of
-`bench/tune_refine.py` (never the benchmark's) for every --texture-dir, and is compared with
-the shipped default figure by figure, as printed (EPE to 0.001 px, shares to 0.01 points):
+would ship: for each --blend W, (1 - W) * the default + W * the run, and with --alone the
+run's own weights (or the mean of --average-with), each stored in fp16 as the export stores
+it (an fp32 file of the same weights can print another figure). Each runs on the tuning
+sets of `bench/tune_refine.py` (never the benchmark's) for every --texture-dir, and is
+compared with the shipped default figure by figure, as printed (EPE to 0.001 px, shares to
+0.01 points):
 
     a candidate passes when no set's network EPE, refined EPE (the shipped refinement
     settings) or network bad@8 is higher than the default's.
@@ -77,13 +79,18 @@ Figures = dict[str, dict[str, float]]  # set name -> figure -> value, rounded as
 EXACT = "_exact"  # suffix of a figure's unrounded value (figures() keeps both)
 
 
+def shipped_file(model: UniTT, out: Path, what: str) -> Path:
+    """`model` stored in fp16 at `out`, as `export_default.py` ships weights."""
+    return save_checkpoint(model, out, provenance=f"judge_stage: {what}",
+                           licence=PROJECT_LICENCE, dtype=torch.float16)
+
+
 def blend_file(run: UniTT, default: UniTT, weight: float, out: Path) -> Path:
     """The fp16 file that `export_default.py --blend weight` would ship, written to `out`
     (`run` itself is left as it is)."""
     model = copy.deepcopy(run)
     blend_weights(model, default, weight)
-    return save_checkpoint(model, out, provenance=f"judge_stage: blend {weight:g}",
-                           licence=PROJECT_LICENCE, dtype=torch.float16)
+    return shipped_file(model, out, f"blend {weight:g}")
 
 
 def figures(sets: dict, checkpoint: Path, cache: Path | None) -> Figures:
@@ -209,7 +216,7 @@ def main() -> None:
     note = unchecked_note(starts, "the shipped default")
     if note:
         print(note, flush=True)
-    (stage_weights, run_model), others = loaded[0], loaded[1:]
+    run_model, others = loaded[0][1], loaded[1:]
     if args.cache_dir is not None:
         args.cache_dir.mkdir(parents=True, exist_ok=True)
 
@@ -232,18 +239,18 @@ def main() -> None:
         if others:
             average_weights(run_model, [model for _, model in others])
             names = ", ".join(str(run) for run in runs)
-            stage_weights = save_checkpoint(run_model, Path(tmp) / "average.safetensors",
-                                            provenance=f"judge_stage: average of {names}",
-                                            licence=PROJECT_LICENCE, dtype=torch.float32)
             alone = f"average of {len(runs)} runs"
             print(f"judging the average of {names}", flush=True)
         candidates = {f"blend {w:g} (fp16)": blend_file(run_model, default_model, w,
                                                         Path(tmp) / f"blend{i}.safetensors")
                       for i, w in enumerate(args.blend)}
         if args.alone:
-            candidates = {alone: stage_weights, **candidates}
+            own = shipped_file(run_model, Path(tmp) / "alone.safetensors", alone)
+            candidates = {f"{alone} (fp16)": own, **candidates}
             if args.ema and not others:
-                candidates = {"last weights alone": run_weights(args.run), **candidates}
+                last = shipped_file(load_model(run_weights(args.run)),
+                                    Path(tmp) / "last.safetensors", "last weights alone")
+                candidates = {"last weights alone (fp16)": last, **candidates}
         checkpoints = {"shipped default (fp16)": DEFAULT_CHECKPOINT, **candidates}
         verdicts: dict[str, list[str]] = {label: [] for label in candidates}
         held_out = validation(args.run, checkpoints)

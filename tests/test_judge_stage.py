@@ -20,6 +20,13 @@ def _figures(epe=1.0, refined_epe=0.8, bad8=3.0, bad2=6.0, refined_bad2=5.0):
             "refined_bad2": refined_bad2}
 
 
+def _float_dtypes(path) -> set[torch.dtype]:
+    """The dtypes a checkpoint file stores its floating-point tensors in."""
+    with safe_open(str(path), "pt") as f:
+        return {t.dtype for t in (f.get_tensor(k) for k in f.keys())  # noqa: SIM118
+                if t.is_floating_point()}
+
+
 def test_a_rise_anywhere_fails_however_much_is_gained_elsewhere(bench) -> None:
     judge = bench("judge_stage")
     default = {"synthetic": _figures(2.0, 1.5), "sharp": _figures(1.0, 0.689)}
@@ -153,10 +160,11 @@ def test_average_with_judges_the_mean_of_the_runs_and_its_blends(tmp_path, monke
     for name, model in runs.items():
         save_checkpoint(model, tmp_path / name / "model.safetensors", provenance="test",
                         licence=PROJECT_LICENCE)
-    judged = []  # the weights of each checkpoint the tuning sets run, in order
+    judged, stored = [], []  # each judged checkpoint's weights and float dtypes, in order
 
     def fake_figures(sets, checkpoint, cache):
         judged.append(load_model(checkpoint).state_dict())
+        stored.append(_float_dtypes(checkpoint))
         return {name: _figures() for name in sets}
 
     monkeypatch.setattr(judge, "tuning_sets", lambda folder: {"textures": []})
@@ -168,14 +176,16 @@ def test_average_with_judges_the_mean_of_the_runs_and_its_blends(tmp_path, monke
                                       str(tmp_path / "b"), str(tmp_path / "c")])
     judge.main()
     out = capsys.readouterr().out
-    assert "average of 3 runs: passes" in out and "blend 0.5 (fp16): passes" in out
+    assert "average of 3 runs (fp16): passes" in out and "blend 0.5 (fp16): passes" in out
     assert f"{tmp_path / 'a'}, {tmp_path / 'b'}, {tmp_path / 'c'} record(s) no start" in out
     default, average, blend = judged
+    # the mean alone is judged as the export ships it, in fp16, like the blends
+    assert stored[1] == stored[2] == {torch.float16}
     states = [model.state_dict() for model in runs.values()]
     floats = [k for k, v in states[0].items() if v.is_floating_point()]
     for k in floats:
         mean = (states[0][k] + states[1][k] + states[2][k]) / 3
-        torch.testing.assert_close(average[k], mean)
+        torch.testing.assert_close(average[k].float(), mean.half().float(), rtol=0, atol=0)
         expected = (0.5 * default[k].float() + 0.5 * mean).half().float()
         torch.testing.assert_close(blend[k].float(), expected, rtol=0, atol=1e-3)
 
@@ -194,10 +204,11 @@ def test_ema_judges_the_moving_average_and_alone_the_last_weights_too(tmp_path, 
         capsys.readouterr().err
     save_checkpoint(average, run / "model-ema.safetensors", provenance="test",
                     licence=PROJECT_LICENCE)
-    judged = {}
+    judged, stored = {}, []
 
     def fake_figures(sets, checkpoint, cache):
         judged[len(judged)] = load_model(checkpoint).state_dict()
+        stored.append(_float_dtypes(checkpoint))
         return {name: _figures() for name in sets}
 
     monkeypatch.setattr(judge, "tuning_sets", lambda folder: {"textures": []})
@@ -208,13 +219,16 @@ def test_ema_judges_the_moving_average_and_alone_the_last_weights_too(tmp_path, 
                                       "--blend", "0.5"])
     judge.main()
     out = capsys.readouterr().out
-    for label in ("last weights alone", "moving average alone", "blend 0.5 (fp16)"):
+    for label in ("last weights alone (fp16)", "moving average alone (fp16)",
+                  "blend 0.5 (fp16)"):
         assert f"{label}: passes" in out
+    assert stored[1:] == [{torch.float16}] * 3
     default, judged_last, judged_average, blend = judged.values()
     for k, v in average.state_dict().items():
         if v.is_floating_point():
-            torch.testing.assert_close(judged_last[k], last.state_dict()[k])
-            torch.testing.assert_close(judged_average[k], v)
+            torch.testing.assert_close(judged_last[k].float(), last.state_dict()[k].half().float(),
+                                       rtol=0, atol=0)
+            torch.testing.assert_close(judged_average[k].float(), v.half().float(), rtol=0, atol=0)
             expected = (0.5 * default[k].float() + 0.5 * v).half().float()
             torch.testing.assert_close(blend[k].float(), expected, rtol=0, atol=1e-3)
 
