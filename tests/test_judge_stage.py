@@ -94,10 +94,8 @@ def test_a_blend_is_judged_as_the_fp16_file_the_export_would_ship(tmp_path, benc
                            tmp_path / "blend.safetensors")
     blended = load_model(out).state_dict()
     ours, theirs = run.state_dict(), load_model(default_path).state_dict()
-    with safe_open(str(out), "pt") as f:
-        stored = {k: f.get_tensor(k).dtype for k in f.keys()}  # noqa: SIM118
+    assert _float_dtypes(out) == {torch.float16}
     floats = [k for k, v in ours.items() if v.is_floating_point()]
-    assert floats and all(stored[k] == torch.float16 for k in floats)
     for k in floats:
         expected = (0.7 * theirs[k].float() + 0.3 * ours[k].float()).half().float()
         torch.testing.assert_close(blended[k].float(), expected, rtol=0, atol=1e-3)
