@@ -22,7 +22,7 @@ does not depend on the texture folder, so it runs with the first folder only.
     python bench/judge_stage.py runs/NEW [--blend 0.1 0.2 0.3] [--alone]
                                 [--average-with RUN [RUN ...]]
                                 [--texture-dir DIR [DIR ...]] [--sets NAME ...]
-                                [--ema] [--cache-dir DIR]
+                                [--ema] [--draw D] [--pairs N] [--cache-dir DIR]
 
 --average-with puts in the run's place the mean of its weights and those runs' (each
 floating-point tensor, `export_default.average_weights`): for runs that started from the
@@ -41,6 +41,10 @@ kind the run trained on, not the tuning sets.
 --ema judges the moving average of the weights that a run trained with `unitt train
 --ema-decay` wrote (model-ema.safetensors) in the run's place; --alone then judges the run's
 last weights as well, so the two can be compared.
+--draw and --pairs pick the tuning sets' scenes as `tune_refine.py` does: the default
+(draw 0, 8 pairs) is the fixed draw that chose every shipped file up to stage 56, so the
+shipped file's figures there are selected low; a judgment on a draw no earlier one read
+compares the candidates and the shipped file without that selection.
 --cache-dir keeps every candidate's predictions (`tune_refine.py --cache`), so that a rerun
 with other weights only runs the new ones.
 """
@@ -62,7 +66,7 @@ from export_default import (  # bench/ is on sys.path when run as a script
     start_problems,
     unchecked_note,
 )
-from tune_refine import TEXTURES, pooled, predictions, sets_digest, tuning_sets
+from tune_refine import MAX_PAIRS, TEXTURES, pooled, predictions, sets_digest, tuning_sets
 
 from model import UniTT, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
@@ -178,8 +182,17 @@ def main() -> None:
     parser.add_argument("--texture-dir", type=Path, nargs="+", default=[TEXTURES],
                         help="texture folders of the cluttered, sharp and texture sets")
     parser.add_argument("--sets", nargs="*", default=None, help="default: all four")
+    parser.add_argument("--draw", type=int, default=0,
+                        help="which draw of the tuning sets' scenes (tune_refine.py --draw; "
+                        "default 0: the fixed sets)")
+    parser.add_argument("--pairs", type=int, default=8,
+                        help="scenes in each generated tuning set (default 8)")
     parser.add_argument("--cache-dir", type=Path, default=None)
     args = parser.parse_args()
+    if args.draw < 0:
+        parser.error(f"--draw must be 0 (the fixed sets) or more, got {args.draw}")
+    if not 1 <= args.pairs <= MAX_PAIRS:
+        parser.error(f"--pairs must be 1 to {MAX_PAIRS}, got {args.pairs}")
     bad = [w for w in args.blend if not 0.0 < w <= 1.0]
     if bad:
         parser.error(f"--blend weights must be in (0, 1] (the run's share), got {bad}")
@@ -223,7 +236,7 @@ def main() -> None:
     folder_sets = []
     for i, folder in enumerate(args.texture_dir):
         try:
-            sets = tuning_sets(folder)
+            sets = tuning_sets(folder, args.draw, args.pairs)
         except ValueError as err:
             parser.error(f"--texture-dir: {err}")
         wanted = set(args.sets or sets)
@@ -234,6 +247,8 @@ def main() -> None:
             wanted.discard("synthetic")  # the same pairs whatever the folder
         folder_sets.append((folder, {k: v for k, v in sets.items() if k in wanted}))
 
+    print(f"tuning sets: draw {args.draw}, {args.pairs} pairs in each generated set",
+          flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         alone = "moving average alone" if args.ema else "stage alone"
         if others:

@@ -13,12 +13,16 @@ reports. Four sets, all outside the training streams and the benchmark's scenes:
 The cluttered, sharp and texture sets take the recipe's texture folder, or --texture-dir: to
 compare weights trained on a grown folder with earlier ones on the earlier sets, give a
 copy of the folder as it was.
+--draw D (default 0) shifts every set's seeds by D * 100,000 (the texture set's warps too)
+and --pairs N (default 8) sets the generated sets' size: draw 0 with 8 pairs is the fixed
+set every judgment read up to stage 60, whose figures the shipped weights were chosen on;
+a new draw gives scenes that no choice has seen.
 Each set prints EPE, bad@1, bad@2 and bad@8 (the share beyond the refinement's band) for
 the network, each refinement setting and SGBM.
 
     python bench/tune_refine.py [--checkpoint PATH] [--cache preds.npz] [--precision fp32]
                                 [--refine '{}' '{"filter_radius": 13}' ...] [--sets ...]
-                                [--texture-dir DIR] [--no-sgbm]
+                                [--texture-dir DIR] [--draw D] [--pairs N] [--no-sgbm]
 
 --refine takes RefineConfig overrides as JSON, one setting per argument (default: the
 shipped settings; none: the network and SGBM only). --cache keeps the network's
@@ -59,20 +63,37 @@ def cluttered_pairs(count: int, sharp: bool, start: int = 30_000,
                            name="sharp" if sharp else "cluttered")
 
 
-def texture_pairs(textures: Path = TEXTURES) -> list[EvalPair]:
+def texture_pairs(textures: Path = TEXTURES, seed: int = 500) -> list[EvalPair]:
     files = sorted(p for p in textures.iterdir() if p.suffix == ".jpg")
-    return [photo_pair(f"texture:{p.stem}", read_image(p), seed=500 + i, width=384,
+    return [photo_pair(f"texture:{p.stem}", read_image(p), seed=seed + i, width=384,
                        max_disparity=24.0) for i, p in enumerate(files)]
 
 
-def tuning_sets(textures: Path = TEXTURES) -> dict[str, list[EvalPair]]:
+# Draw d of the tuning sets shifts every seed by d * DRAW_STRIDE; a set holds at most
+# MAX_PAIRS scenes, so no two draws (nor a draw and the benchmark's 10,000+) share one.
+DRAW_STRIDE = 100_000
+MAX_PAIRS = 1_000
+
+
+def tuning_sets(textures: Path = TEXTURES, draw: int = 0,
+                pairs: int = 8) -> dict[str, list[EvalPair]]:
+    """The four tuning sets of `textures`, drawn `draw`, with `pairs` scenes in each
+    generated set (the texture set has one pair per crop). Draw 0, 8 pairs, is the fixed
+    one every judgment up to stage 60 read; a later draw gives scenes none of them saw."""
     if not textures.is_dir() or not any(p.suffix == ".jpg" for p in textures.iterdir()):
         raise ValueError(f"{textures} is not a folder of .jpg textures: give --texture-dir "
                          "a texture folder (as python -m model.data.textures writes one)")
-    return {"synthetic": synthetic_pairs(8, 384, 768, start=20_000),
-            "cluttered": cluttered_pairs(8, sharp=False, textures=textures),
-            "sharp": cluttered_pairs(8, sharp=True, textures=textures),
-            "textures": texture_pairs(textures)}
+    if draw < 0:
+        raise ValueError(f"the draw must be 0 (the fixed sets) or more, got {draw}")
+    if not 1 <= pairs <= MAX_PAIRS:
+        raise ValueError(f"a set holds 1 to {MAX_PAIRS} pairs, got {pairs}")
+    shift = draw * DRAW_STRIDE
+    return {"synthetic": synthetic_pairs(pairs, 384, 768, start=20_000 + shift),
+            "cluttered": cluttered_pairs(pairs, sharp=False, start=30_000 + shift,
+                                         textures=textures),
+            "sharp": cluttered_pairs(pairs, sharp=True, start=30_000 + shift,
+                                     textures=textures),
+            "textures": texture_pairs(textures, seed=500 + shift)}
 
 
 def pooled_row(acc: MetricAccumulator) -> str:
@@ -156,6 +177,10 @@ def main() -> None:
     parser.add_argument("--texture-dir", type=Path, default=TEXTURES,
                         help="texture folder of the cluttered, sharp and texture sets "
                         "(default: the recipe's, model/recipes/textures)")
+    parser.add_argument("--draw", type=int, default=0,
+                        help="which draw of the sets' scenes (default 0: the fixed sets)")
+    parser.add_argument("--pairs", type=int, default=8,
+                        help="scenes in each generated set (default 8)")
     parser.add_argument("--no-sgbm", action="store_true")
     args = parser.parse_args()
 
@@ -173,8 +198,12 @@ def main() -> None:
         overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
         configs.append((text, RefineConfig(**overrides)))
 
+    if args.draw < 0:
+        parser.error(f"--draw must be 0 (the fixed sets) or more, got {args.draw}")
+    if not 1 <= args.pairs <= MAX_PAIRS:
+        parser.error(f"--pairs must be 1 to {MAX_PAIRS}, got {args.pairs}")
     try:
-        sets = tuning_sets(args.texture_dir)
+        sets = tuning_sets(args.texture_dir, args.draw, args.pairs)
     except ValueError as err:
         raise SystemExit(f"--texture-dir: {err}") from None
     if args.sets:

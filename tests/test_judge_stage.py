@@ -123,6 +123,8 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, monkeypatch, capsys
          "is a 'small' model"),
         ([str(tmp_path / "tiny"), "--average-with", str(tmp_path / "tiny" / ".")],
          "given twice; name each run once"),
+        ([str(tmp_path / "tiny"), "--draw", "-1"], "--draw must be 0 (the fixed sets) or more"),
+        ([str(tmp_path / "tiny"), "--pairs", "0"], "--pairs must be 1 to 1000"),
     ]
     for argv, message in cases:
         monkeypatch.setattr(sys, "argv", ["judge_stage.py", *argv])
@@ -165,7 +167,7 @@ def test_average_with_judges_the_mean_of_the_runs_and_its_blends(tmp_path, monke
         stored.append(_float_dtypes(checkpoint))
         return {name: _figures() for name in sets}
 
-    monkeypatch.setattr(judge, "tuning_sets", lambda folder: {"textures": []})
+    monkeypatch.setattr(judge, "tuning_sets", lambda folder, *_: {"textures": []})
     monkeypatch.setattr(judge, "sets_digest", lambda sets: "0" * 64)
     monkeypatch.setattr(judge, "figures", fake_figures)
     monkeypatch.setattr(judge, "validation", lambda run, checkpoints: "not in this test")
@@ -209,7 +211,7 @@ def test_ema_judges_the_moving_average_and_alone_the_last_weights_too(tmp_path, 
         stored.append(_float_dtypes(checkpoint))
         return {name: _figures() for name in sets}
 
-    monkeypatch.setattr(judge, "tuning_sets", lambda folder: {"textures": []})
+    monkeypatch.setattr(judge, "tuning_sets", lambda folder, *_: {"textures": []})
     monkeypatch.setattr(judge, "sets_digest", lambda sets: "0" * 64)
     monkeypatch.setattr(judge, "figures", fake_figures)
     monkeypatch.setattr(judge, "validation", lambda run, checkpoints: "not in this test")
@@ -240,7 +242,7 @@ def test_runs_that_did_not_start_from_the_shipped_default_are_refused(tmp_path, 
     for name, start in (("ours", shipped), ("theirs", "e" * 64)):
         save_checkpoint(load_model("default"), tmp_path / name / "model.safetensors",
                         provenance="test", licence=PROJECT_LICENCE, init_sha256=start)
-    monkeypatch.setattr(judge, "tuning_sets", lambda folder: {"textures": []})
+    monkeypatch.setattr(judge, "tuning_sets", lambda folder, *_: {"textures": []})
     monkeypatch.setattr(judge, "figures", lambda *a: pytest.fail("judged a refused run"))
     monkeypatch.setattr(sys, "argv", ["judge_stage.py", str(tmp_path / "ours"), "--alone",
                                       "--average-with", str(tmp_path / "theirs")])

@@ -63,3 +63,24 @@ def test_texture_dir_picks_the_folder_of_the_texture_sets(tmp_path, bench) -> No
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="not a folder of .jpg textures"):
         tune.tuning_sets(tmp_path / "empty")
+
+
+def test_a_later_draw_gives_other_scenes_and_warps_of_the_same_crops(tmp_path, bench) -> None:
+    tune = bench("tune_refine")
+    for name in ("brick-0.jpg", "text-1.jpg"):
+        (tmp_path / name).write_bytes((tune.TEXTURES / name).read_bytes())
+    fixed, fresh = tune.tuning_sets(tmp_path, pairs=1), tune.tuning_sets(tmp_path, 1, pairs=2)
+    # draw 0 is the fixed sets' seeds, as every judgment up to stage 60 read them
+    assert [p.name for p in fixed["synthetic"]] == ["synthetic:20000"]
+    assert [p.name for p in fixed["cluttered"]] == ["cluttered:30000"]
+    assert [p.name for p in fresh["synthetic"]] == ["synthetic:120000", "synthetic:120001"]
+    assert [p.name for p in fresh["sharp"]] == ["sharp:130000", "sharp:130001"]
+    assert fresh["synthetic"][0].left.shape == (384, 768, 3)
+    assert not np.array_equal(fixed["cluttered"][0].disparity, fresh["cluttered"][0].disparity)
+    np.testing.assert_array_equal(fresh["cluttered"][0].disparity, fresh["sharp"][0].disparity)
+    assert [p.name for p in fresh["textures"]] == [p.name for p in fixed["textures"]]
+    assert not np.array_equal(fixed["textures"][0].disparity, fresh["textures"][0].disparity)
+    for draw, pairs, message in ((-1, 8, "the draw must be 0"), (0, 0, "1 to 1000 pairs"),
+                                 (0, 1001, "1 to 1000 pairs")):
+        with pytest.raises(ValueError, match=message):
+            tune.tuning_sets(tmp_path, draw, pairs)
