@@ -66,7 +66,14 @@ from export_default import (  # bench/ is on sys.path when run as a script
     start_problems,
     unchecked_note,
 )
-from tune_refine import MAX_PAIRS, TEXTURES, pooled, predictions, sets_digest, tuning_sets
+from tune_refine import (
+    TEXTURES,
+    draw_problem,
+    pooled,
+    predictions,
+    sets_digest,
+    tuning_sets,
+)
 
 from model import UniTT, load_model
 from model.checkpoint import DEFAULT_CHECKPOINT, PROJECT_LICENCE, file_sha256, save_checkpoint
@@ -189,10 +196,9 @@ def main() -> None:
                         help="scenes in each generated tuning set (default 8)")
     parser.add_argument("--cache-dir", type=Path, default=None)
     args = parser.parse_args()
-    if args.draw < 0:
-        parser.error(f"--draw must be 0 (the fixed sets) or more, got {args.draw}")
-    if not 1 <= args.pairs <= MAX_PAIRS:
-        parser.error(f"--pairs must be 1 to {MAX_PAIRS}, got {args.pairs}")
+    problem = draw_problem(args.draw, args.pairs)
+    if problem:
+        parser.error(problem)
     bad = [w for w in args.blend if not 0.0 < w <= 1.0]
     if bad:
         parser.error(f"--blend weights must be in (0, 1] (the run's share), got {bad}")

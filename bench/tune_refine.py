@@ -75,6 +75,15 @@ DRAW_STRIDE = 100_000
 MAX_PAIRS = 1_000
 
 
+def draw_problem(draw: int, pairs: int) -> str | None:
+    """What is wrong with a draw of the tuning sets (--draw, --pairs), or None."""
+    if draw < 0:
+        return f"--draw must be 0 (the fixed sets) or more, got {draw}"
+    if not 1 <= pairs <= MAX_PAIRS:
+        return f"--pairs must be 1 to {MAX_PAIRS}, got {pairs}"
+    return None
+
+
 def tuning_sets(textures: Path = TEXTURES, draw: int = 0,
                 pairs: int = 8) -> dict[str, list[EvalPair]]:
     """The four tuning sets of `textures`, drawn `draw`, with `pairs` scenes in each
@@ -83,10 +92,9 @@ def tuning_sets(textures: Path = TEXTURES, draw: int = 0,
     if not textures.is_dir() or not any(p.suffix == ".jpg" for p in textures.iterdir()):
         raise ValueError(f"{textures} is not a folder of .jpg textures: give --texture-dir "
                          "a texture folder (as python -m model.data.textures writes one)")
-    if draw < 0:
-        raise ValueError(f"the draw must be 0 (the fixed sets) or more, got {draw}")
-    if not 1 <= pairs <= MAX_PAIRS:
-        raise ValueError(f"a set holds 1 to {MAX_PAIRS} pairs, got {pairs}")
+    problem = draw_problem(draw, pairs)
+    if problem:
+        raise ValueError(problem)
     shift = draw * DRAW_STRIDE
     return {"synthetic": synthetic_pairs(pairs, 384, 768, start=20_000 + shift),
             "cluttered": cluttered_pairs(pairs, sharp=False, start=30_000 + shift,
@@ -198,10 +206,9 @@ def main() -> None:
         overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
         configs.append((text, RefineConfig(**overrides)))
 
-    if args.draw < 0:
-        parser.error(f"--draw must be 0 (the fixed sets) or more, got {args.draw}")
-    if not 1 <= args.pairs <= MAX_PAIRS:
-        parser.error(f"--pairs must be 1 to {MAX_PAIRS}, got {args.pairs}")
+    problem = draw_problem(args.draw, args.pairs)
+    if problem:
+        parser.error(problem)
     try:
         sets = tuning_sets(args.texture_dir, args.draw, args.pairs)
     except ValueError as err:

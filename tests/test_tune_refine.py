@@ -80,7 +80,7 @@ def test_a_later_draw_gives_other_scenes_and_warps_of_the_same_crops(tmp_path, b
     np.testing.assert_array_equal(fresh["cluttered"][0].disparity, fresh["sharp"][0].disparity)
     assert [p.name for p in fresh["textures"]] == [p.name for p in fixed["textures"]]
     assert not np.array_equal(fixed["textures"][0].disparity, fresh["textures"][0].disparity)
-    for draw, pairs, message in ((-1, 8, "the draw must be 0"), (0, 0, "1 to 1000 pairs"),
-                                 (0, 1001, "1 to 1000 pairs")):
+    for draw, pairs, message in ((-1, 8, "--draw must be 0"), (0, 0, "--pairs must be 1 to 1000"),
+                                 (0, 1001, "--pairs must be 1 to 1000")):
         with pytest.raises(ValueError, match=message):
             tune.tuning_sets(tmp_path, draw, pairs)
