@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +78,32 @@ def test_default_model_card_exists_and_names_the_recipe():
     card = DEFAULT_CHECKPOINT.with_suffix(".md").read_text()
     for needle in ("model/recipes/default.json", "tiny", "synthetic", "MIT"):
         assert needle in card
+
+
+def test_model_card_totals_are_the_shipped_files():
+    """The card's budget line is written by hand: it must say what default.json records."""
+    card = DEFAULT_CHECKPOINT.with_suffix(".md").read_text()
+    summary = json.loads(CARD.read_text())
+    budget = re.search(r"\*\*Training budget:\*\*(.*?)\n- \*\*", card, re.S).group(1)
+    budget = " ".join(budget.split())
+    figures = [f"{len(summary['stages'])} shipped stages", f"{summary['steps']:,} steps",
+               f"{summary['pairs_seen']:,} synthetic pairs",
+               f"{summary['unique_pairs']:,} of them distinct",
+               f"{summary['train_seconds']:,} s of steps ({summary['train_seconds'] / 3600:.1f} h)"]
+    for figure in figures:
+        assert figure in budget, (figure, budget)
+    size = f"{DEFAULT_CHECKPOINT.stat().st_size / 1e6:.1f} MB"
+    assert f"fp16 storage, {size}" in card
+
+
+def test_model_card_links_its_history():
+    card = DEFAULT_CHECKPOINT.with_suffix(".md").read_text()
+    links = re.findall(r"\]\(([^)]+\.md)\)", card)
+    assert links, "the card links no history"
+    for link in links:
+        history = DEFAULT_CHECKPOINT.parent / link
+        assert history.is_file(), link
+        assert "Stage 1" in history.read_text()
 
 
 @pytest.mark.slow
