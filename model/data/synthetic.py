@@ -68,6 +68,7 @@ class SyntheticConfig:
     thin_prob: float = 0.2  # foreground shapes that are thin bars or poles
     standing_prob: float = 0.55  # foreground shapes standing on the ground (if any)
     specular_prob: float = 0.3  # scenes with a view-dependent highlight
+    low_contrast_prob: float = 0.12  # surfaces whose procedural texture is faint
     max_noise: float = 0.02  # largest sensor read-noise std
     bank_seed: int = 0  # seed of the shared noise bank (part of a scene's definition)
 
@@ -92,7 +93,8 @@ class SyntheticConfig:
             raise ValueError("SyntheticConfig needs 0 <= min_layers <= max_layers, got "
                              f"min_layers={self.min_layers}, max_layers={self.max_layers}")
         for name in ("texture_image_prob", "ground_prob", "wall_prob", "skyline_prob",
-                     "curved_prob", "hole_prob", "thin_prob", "standing_prob", "specular_prob"):
+                     "curved_prob", "hole_prob", "thin_prob", "standing_prob", "specular_prob",
+                     "low_contrast_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"SyntheticConfig.{name} is a probability: use a value in "
                                  f"[0, 1], got {getattr(self, name)!r}")
@@ -335,7 +337,7 @@ def _colour(r: _Draw, style: str) -> list[float]:
 
 
 def _texture(r: _Draw, f: _Frame, style: str, slope: float, where: tuple[float, float, float],
-             images: int, image_prob: float) -> list[float]:
+             images: int, image_prob: float, low_prob: float) -> list[float]:
     """Texture of one surface (see `_ROWS`). `slope`: its largest dd/dx, so the finest
     detail stays >= ~4 px wide in the right view too (no aliasing); `where`: its centre
     and size, px (for shading). The frame maps left pixels straight to grid_sample
@@ -358,7 +360,7 @@ def _texture(r: _Draw, f: _Frame, style: str, slope: float, where: tuple[float, 
         else:
             offset, t["wrap"] = r.u(0, _BANK_SIZE), 1.0
         t[f"a{name}0"], t[f"a{name}1"], t[f"t{name}"] = ax * k, ay * k, offset * k - 1
-    low = r.chance(0.12)
+    low = r.chance(low_prob)  # faint: shadowed or plain paint, where noise rivals texture
     contrast = r.log_u(0.004, 0.03) if low else r.log_u(0.04, 0.45 if style != "far" else 0.25)
     beta = r.u(-0.5, 0.6)  # 0: equal energy per octave, as in photographs
     weights = [lam ** beta * r.u(0.5, 1.5) for lam in _BAND_WAVELENGTHS]
@@ -426,7 +428,8 @@ def _compose(r: _Draw, cfg: SyntheticConfig, f: _Frame, images: int) -> list[_La
 
     def texture(style: str, slope: float, where: tuple[float, float, float] = (W / 2, H / 2, W)
                 ) -> list[float]:
-        return _texture(r, f, style, slope, where, images, cfg.texture_image_prob)
+        return _texture(r, f, style, slope, where, images, cfg.texture_image_prob,
+                        cfg.low_contrast_prob)
 
     far = D * r.u(0.0, 0.15) if r.chance(0.5) else D * r.u(0.1, 0.5)  # outdoors / indoors
     bg = _Layer(a=far, b=r.sym(0.03), c=r.sym(0.15) * D / H, cx=W / 2, cy=H / 2)

@@ -165,6 +165,19 @@ def test_photometric_differences_between_the_views() -> None:
     assert wrong > photo
 
 
+def test_low_contrast_prob_sets_the_share_of_faint_surfaces() -> None:
+    def texture_strength(share: float) -> float:  # median |d/dx| of grey: surfaces, not edges
+        config = small(low_contrast_prob=share, texture_image_prob=0.0, photometric=False)
+        grey = SyntheticStereo(config).generate(SEEDS[:6])["left"].mean(1)
+        return (grey[..., 1:] - grey[..., :-1]).abs().median().item()
+
+    faint, usual, busy = texture_strength(1.0), texture_strength(0.12), texture_strength(0.0)
+    assert faint < 0.35 * usual  # every surface faint (shading and colour drift remain)
+    assert usual < busy  # the default's few faint surfaces already show
+    with pytest.raises(ValueError, match="low_contrast_prob is a probability"):
+        small(low_contrast_prob=1.2)
+
+
 def test_texture_dir_images_become_textures(tmp_path) -> None:
     rng = np.random.default_rng(0)
     for i in range(3):  # red photographs-to-be in three formats
