@@ -92,9 +92,7 @@ class SyntheticConfig:
         if not 0 <= self.min_layers <= self.max_layers:
             raise ValueError("SyntheticConfig needs 0 <= min_layers <= max_layers, got "
                              f"min_layers={self.min_layers}, max_layers={self.max_layers}")
-        for name in ("texture_image_prob", "ground_prob", "wall_prob", "skyline_prob",
-                     "curved_prob", "hole_prob", "thin_prob", "standing_prob", "specular_prob",
-                     "low_contrast_prob"):
+        for name in (f.name for f in fields(self) if f.name.endswith("_prob")):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"SyntheticConfig.{name} is a probability: use a value in "
                                  f"[0, 1], got {getattr(self, name)!r}")
@@ -337,14 +335,14 @@ def _colour(r: _Draw, style: str) -> list[float]:
 
 
 def _texture(r: _Draw, f: _Frame, style: str, slope: float, where: tuple[float, float, float],
-             images: int, image_prob: float, low_prob: float) -> list[float]:
+             images: int, cfg: SyntheticConfig) -> list[float]:
     """Texture of one surface (see `_ROWS`). `slope`: its largest dd/dx, so the finest
     detail stays >= ~4 px wide in the right view too (no aliasing); `where`: its centre
     and size, px (for shading). The frame maps left pixels straight to grid_sample
     coordinates of the bank: g = A (x, y) + t."""
     t = dict.fromkeys(_ROWS, 0.0)
     # drawn with or without images, so texture_dir never changes a scene's geometry
-    use_image = r.chance(image_prob) and images > 0
+    use_image = r.chance(cfg.texture_image_prob) and images > 0
     scale = r.log_u(0.22, 0.75 * (1.0 - slope))  # texels per pixel
     aniso = r.log_u(1.0, 3.0) if r.chance(0.35) or style == "ground" else 1.0
     aniso = 1.0 if use_image else aniso
@@ -360,7 +358,7 @@ def _texture(r: _Draw, f: _Frame, style: str, slope: float, where: tuple[float, 
         else:
             offset, t["wrap"] = r.u(0, _BANK_SIZE), 1.0
         t[f"a{name}0"], t[f"a{name}1"], t[f"t{name}"] = ax * k, ay * k, offset * k - 1
-    low = r.chance(low_prob)  # faint: shadowed or plain paint, where noise rivals texture
+    low = r.chance(cfg.low_contrast_prob)  # faint: shadows, plain paint; noise rivals texture
     contrast = r.log_u(0.004, 0.03) if low else r.log_u(0.04, 0.45 if style != "far" else 0.25)
     beta = r.u(-0.5, 0.6)  # 0: equal energy per octave, as in photographs
     weights = [lam ** beta * r.u(0.5, 1.5) for lam in _BAND_WAVELENGTHS]
@@ -428,8 +426,7 @@ def _compose(r: _Draw, cfg: SyntheticConfig, f: _Frame, images: int) -> list[_La
 
     def texture(style: str, slope: float, where: tuple[float, float, float] = (W / 2, H / 2, W)
                 ) -> list[float]:
-        return _texture(r, f, style, slope, where, images, cfg.texture_image_prob,
-                        cfg.low_contrast_prob)
+        return _texture(r, f, style, slope, where, images, cfg)
 
     far = D * r.u(0.0, 0.15) if r.chance(0.5) else D * r.u(0.1, 0.5)  # outdoors / indoors
     bg = _Layer(a=far, b=r.sym(0.03), c=r.sym(0.15) * D / H, cx=W / 2, cy=H / 2)
